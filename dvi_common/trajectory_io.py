@@ -1,0 +1,42 @@
+"""Trajectory files in TUM format: ``t tx ty tz qx qy qz qw`` per line, seconds and metres."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .data.tables import check_increasing, read_table
+from .data.types import Trajectory
+from .errors import DataError
+from .geometry import T_from_pos_quat, pos_quat_from_T
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """Read a TUM trajectory. Duplicate stamps are dropped (logged); unordered stamps raise DataError."""
+    tab = read_table(path, n_numeric=8)
+    v = tab.values
+    keep = check_increasing(v[:, 0], tab.path, tab.lines)
+    v = v[keep]
+    norms = np.linalg.norm(v[:, 4:8], axis=1)
+    bad = np.nonzero(np.abs(norms - 1.0) > 1e-2)[0]
+    if len(bad):
+        raise DataError(f"quaternion norm {norms[bad[0]]:.4f} is not 1", tab.path, int(tab.lines[keep][bad[0]]))
+    return Trajectory(v[:, 0].copy(), T_from_pos_quat(v[:, 1:4], v[:, 4:8] / norms[:, None]))
+
+
+def format_tum_line(t: float, T: np.ndarray) -> str:
+    """One TUM line for pose ``T`` (4,4) at time ``t``."""
+    p, q = pos_quat_from_T(T[None])
+    vals = " ".join(f"{x:.9f}" for x in np.concatenate([p[0], q[0]]))
+    return f"{t:.9f} {vals}\n"
+
+
+def write_tum(path: str | Path, traj: Trajectory) -> None:
+    """Write ``traj`` as a TUM file (overwrites)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        fh.write("# timestamp tx ty tz qx qy qz qw\n")
+        for t, T in zip(traj.t, traj.T):
+            fh.write(format_tum_line(float(t), T))
