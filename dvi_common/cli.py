@@ -1,0 +1,123 @@
+"""``dvi-slam`` command line: ``synth``, ``info``, ``eval`` (later issues add run, compare, train, demo).
+
+Each subcommand module is imported only when it runs, so ``dvi-slam info`` never loads torch.
+Exit codes: 0 success, 2 bad input (a DataError: file and line are printed), 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .errors import DataError
+
+EXIT_BAD_INPUT = 2
+
+
+def _resolution(s: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in s.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError("resolution must look like 376x240") from None
+    return w, h
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .synth.asl_writer import write_asl
+    from .synth.generator import SynthConfig
+
+    if args.width <= 0 or args.height <= 0 or args.duration <= 0:
+        raise DataError("width, height and duration must be positive")
+    cfg = SynthConfig(seed=args.seed, duration=args.duration, motion=args.motion, stereo=args.stereo,
+                      width=args.width, height=args.height)
+    mav0 = write_asl(cfg, args.out, workers=args.workers, progress=not args.quiet)
+    print(f"wrote {mav0}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .data.open import open_sequence
+
+    seq = open_sequence(args.dataset, stereo=not args.mono, resolution=args.resolution)
+    info = seq.info()
+    if args.json:
+        print(json.dumps(info))
+    else:
+        for k, v in info.items():
+            print(f"{k:>18}: {v}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from .evaluation import evaluate, load_trajectory
+    from .plotting import plot_trajectories
+
+    est = load_trajectory(args.est)
+    gt = load_trajectory(args.gt)
+    res = evaluate(est, gt, align=args.align, max_diff=args.max_diff)
+    plot = Path(args.plot) if args.plot else Path(args.est).with_suffix(".png")
+    if not args.no_plot:
+        plot_trajectories(res, plot, title=f"{Path(args.est).name} vs {Path(args.gt).name} ({args.align})")
+    out = res.to_dict()
+    if not args.no_plot:
+        out["plot"] = str(plot)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"ATE RMSE ({args.align}): {res.ate_rmse:.4f} m   RPE trans RMSE: {res.rpe_trans_rmse:.4f} m   "
+              f"matched: {res.n_matched}" + ("" if args.no_plot else f"   plot: {plot}"))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="generate a synthetic visual-inertial sequence (EuRoC ASL + depth)")
+    s.add_argument("out", help="output folder (mav0/ is created inside)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--duration", type=float, default=30.0, help="seconds")
+    s.add_argument("--motion", choices=["slow", "fast"], default="slow")
+    s.add_argument("--stereo", action="store_true", help="also render cam1")
+    s.add_argument("--width", type=int, default=376)
+    s.add_argument("--height", type=int, default=240)
+    s.add_argument("--workers", type=int, default=None, help="render processes (default: all CPUs)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_synth)
+
+    i = sub.add_parser("info", help="summarise a dataset (EuRoC ASL, TartanAir, TUM RGB-D)")
+    i.add_argument("dataset")
+    i.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    i.add_argument("--mono", action="store_true", help="read the first camera only")
+    i.add_argument("--resolution", type=_resolution, default=None, help="WxH to resize to, e.g. 376x240")
+    i.set_defaults(func=cmd_info)
+
+    e = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth (evo)")
+    e.add_argument("est", help="estimated trajectory (TUM file)")
+    e.add_argument("gt", help="ground truth: TUM file or dataset folder")
+    e.add_argument("--align", choices=["se3", "sim3", "none"], default="se3")
+    e.add_argument("--max-diff", type=float, default=0.02, help="timestamp association tolerance (s)")
+    e.add_argument("--plot", default=None, help="PNG path (default: EST with .png)")
+    e.add_argument("--no-plot", action="store_true")
+    e.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    e.set_defaults(func=cmd_eval)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,271 @@
+"""Trajectory evaluation (ATE / RPE) against ground truth, built on the ``evo`` library.
+
+Both trajectories are world-from-body ``T_wb`` (N,4,4) in their own world frames; :func:`evaluate`
+associates them by timestamp, aligns the estimate's world frame onto the ground truth's world frame and
+compares the aligned poses. Plotting lives in :mod:`dvi_common.plotting`.
+
+Metrics (all via :mod:`evo.core.metrics`):
+
+- ATE: APE translation part, ``|p_est_aligned(t) - p_gt(t)|`` in metres.
+- RPE: relative pose error over pose pairs ``rpe_delta`` apart; translation in metres, rotation angle in
+  degrees. Pairs are chosen on the ground truth (``pairs_from_reference``) so "metres travelled" means
+  metres the body really travelled, whatever the estimate's scale.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+from evo.core import filters, geometry, metrics, sync
+from evo.core.trajectory import PoseTrajectory3D
+from evo.core.units import Unit
+
+from .data.types import Trajectory
+from .errors import DataError
+from .trajectory_io import read_tum
+
+ALIGN_MODES = ("se3", "sim3", "origin", "none")
+"""``se3``: Umeyama without scale; ``sim3``: Umeyama with scale; ``origin``: first est pose onto first gt
+pose; ``none``: compare in the frames as given."""
+
+RPE_UNITS = {"m": Unit.meters, "f": Unit.frames}
+"""``rpe_unit`` strings: ``m`` = metres travelled (along the ground truth), ``f`` = frames (matched poses)."""
+
+MIN_MATCHED_POSES = 3
+"""Fewest associated poses an evaluation accepts (Umeyama needs 3 non-collinear points)."""
+
+FALLBACK_RPE_DELTA_FRAMES = 1
+"""RPE delta used when the requested one yields no pose pair (trajectory too short)."""
+
+
+@dataclass
+class EvalResult:
+    """Errors of an estimated trajectory against ground truth.
+
+    Attributes:
+        ate_rmse, ate_mean, ate_median, ate_max: ATE statistics (metres) over the matched poses.
+        rpe_trans_rmse: RMSE of the RPE translation part (metres) over pose pairs ``rpe_delta`` apart.
+        rpe_rot_rmse_deg: RMSE of the RPE rotation angle (degrees) over the same pairs.
+        n_matched: number of associated (est, gt) pose pairs.
+        n_est, n_gt: number of poses in the inputs.
+        align: the alignment mode used (one of :data:`ALIGN_MODES`).
+        scale: scale applied to the estimate by the alignment (1.0 unless ``sim3``).
+        rpe_delta, rpe_unit: the RPE delta actually used (after any fallback) and its unit (``m`` / ``f``).
+        rpe_fallback: True when the requested delta gave no pose pair and ``1`` frame was used instead.
+        est_aligned: (n_matched) matched estimate after alignment, in the ground-truth world frame.
+        gt_matched: (n_matched) ground-truth poses matched to ``est_aligned``, same order.
+    """
+
+    ate_rmse: float
+    ate_mean: float
+    ate_median: float
+    ate_max: float
+    rpe_trans_rmse: float
+    rpe_rot_rmse_deg: float
+    n_matched: int
+    n_est: int
+    n_gt: int
+    align: str
+    scale: float
+    rpe_delta: float
+    rpe_unit: str
+    rpe_fallback: bool = False
+    est_aligned: Trajectory | None = field(default=None, repr=False)
+    gt_matched: Trajectory | None = field(default=None, repr=False)
+
+    _NOT_IN_DICT = ("est_aligned", "gt_matched")
+
+    def to_dict(self) -> dict:
+        """JSON-safe summary (Python floats / ints / strs / bools); the trajectories are left out."""
+        out = {}
+        for f in fields(self):
+            if f.name in self._NOT_IN_DICT:
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, (bool, np.bool_)):
+                out[f.name] = bool(v)
+            elif isinstance(v, (int, np.integer)):
+                out[f.name] = int(v)
+            elif isinstance(v, (float, np.floating)):
+                out[f.name] = float(v)
+            else:
+                out[f.name] = str(v)
+        return out
+
+    def ate_errors(self) -> np.ndarray:
+        """(n_matched,) per-pose ATE (metres), ordered like ``gt_matched.t``."""
+        if self.est_aligned is None or self.gt_matched is None:
+            raise ValueError("EvalResult has no trajectories to compute per-pose errors from")
+        return np.linalg.norm(self.est_aligned.positions - self.gt_matched.positions, axis=1)
+
+
+def to_evo(traj: Trajectory, name: str | None = None) -> PoseTrajectory3D:
+    """Convert ``traj`` (t (N,), T (N,4,4)) to an evo trajectory (poses copied, so evo may mutate them)."""
+    if len(traj) == 0:
+        raise DataError(f"cannot convert an empty trajectory ({name or 'unnamed'}) to evo")
+    return PoseTrajectory3D(
+        timestamps=np.asarray(traj.t, dtype=np.float64).copy(),
+        poses_se3=[np.array(T, dtype=np.float64) for T in traj.T],
+        name=name,
+    )
+
+
+def from_evo(traj: PoseTrajectory3D) -> Trajectory:
+    """Convert an evo trajectory back to a :class:`Trajectory` (t (N,), T (N,4,4); no velocity / biases)."""
+    return Trajectory(np.asarray(traj.timestamps, dtype=np.float64).copy(),
+                      np.stack([np.array(T, dtype=np.float64) for T in traj.poses_se3]))
+
+
+def _time_range(traj: Trajectory) -> str:
+    if len(traj) == 0:
+        return "empty"
+    return f"{len(traj)} poses, t = [{traj.t[0]:.6f}, {traj.t[-1]:.6f}] s"
+
+
+def _too_few_matches(n: int, est: Trajectory, gt: Trajectory, max_diff: float) -> DataError:
+    return DataError(
+        f"only {n} pose(s) matched by timestamp (need at least {MIN_MATCHED_POSES}, "
+        f"max time difference {max_diff} s): estimate has {_time_range(est)}; "
+        f"ground truth has {_time_range(gt)}"
+    )
+
+
+def _associate(est: Trajectory, gt: Trajectory, max_diff: float) -> tuple[PoseTrajectory3D, PoseTrajectory3D]:
+    """Matched copies ``(gt_sync, est_sync)`` with equal length, nearest stamps within ``max_diff``."""
+    if len(est) == 0 or len(gt) == 0:
+        raise _too_few_matches(0, est, gt, max_diff)
+    try:
+        gt_sync, est_sync = sync.associate_trajectories(
+            to_evo(gt, "ground truth"), to_evo(est, "estimate"), max_diff=max_diff)
+    except sync.SyncException:
+        raise _too_few_matches(0, est, gt, max_diff) from None
+    if est_sync.num_poses < MIN_MATCHED_POSES:
+        raise _too_few_matches(est_sync.num_poses, est, gt, max_diff)
+    return gt_sync, est_sync
+
+
+def _align(est_sync: PoseTrajectory3D, gt_sync: PoseTrajectory3D, align: str) -> float:
+    """Align ``est_sync`` onto ``gt_sync`` in place; returns the scale applied."""
+    if align == "none":
+        return 1.0
+    if align == "origin":
+        est_sync.align_origin(gt_sync)
+        return 1.0
+    try:
+        _, _, s = est_sync.align(gt_sync, correct_scale=(align == "sim3"))
+    except geometry.GeometryException as exc:
+        raise DataError(
+            f"cannot {align}-align the estimate ({exc}); the matched positions are degenerate "
+            "(e.g. all equal or collinear). Try align='origin' or 'none'") from None
+    return float(s)
+
+
+def _rpe_rmse(gt_sync: PoseTrajectory3D, est_sync: PoseTrajectory3D,
+              relation: metrics.PoseRelation, delta: float, unit: Unit) -> float:
+    rpe = metrics.RPE(relation, delta=delta, delta_unit=unit, pairs_from_reference=True)
+    rpe.process_data((gt_sync, est_sync))
+    return float(rpe.get_statistic(metrics.StatisticsType.rmse))
+
+
+def _rpe(gt_sync: PoseTrajectory3D, est_sync: PoseTrajectory3D,
+         delta: float, unit_name: str) -> tuple[float, float, float, str, bool]:
+    """``(trans_rmse_m, rot_rmse_deg, delta_used, unit_used, fell_back)``."""
+    unit = RPE_UNITS[unit_name]
+    too_short = unit is Unit.meters and gt_sync.path_length < delta
+    if not too_short:
+        try:
+            trans = _rpe_rmse(gt_sync, est_sync, metrics.PoseRelation.translation_part, delta, unit)
+            rot = _rpe_rmse(gt_sync, est_sync, metrics.PoseRelation.rotation_angle_deg, delta, unit)
+            return trans, rot, delta, unit_name, False
+        except filters.FilterException:
+            pass  # no pair at this delta: fall back below
+    delta = FALLBACK_RPE_DELTA_FRAMES
+    trans = _rpe_rmse(gt_sync, est_sync, metrics.PoseRelation.translation_part, delta, Unit.frames)
+    rot = _rpe_rmse(gt_sync, est_sync, metrics.PoseRelation.rotation_angle_deg, delta, Unit.frames)
+    return trans, rot, float(delta), "f", True
+
+
+def _check_args(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> None:
+    if align not in ALIGN_MODES:
+        raise ValueError(f"align must be one of {ALIGN_MODES}, got {align!r}")
+    if rpe_unit not in RPE_UNITS:
+        raise ValueError(f"rpe_unit must be one of {tuple(RPE_UNITS)}, got {rpe_unit!r}")
+    if not (max_diff >= 0.0 and math.isfinite(max_diff)):
+        raise ValueError(f"max_diff must be a finite number >= 0, got {max_diff}")
+    if not (rpe_delta > 0.0 and math.isfinite(rpe_delta)):
+        raise ValueError(f"rpe_delta must be a finite number > 0, got {rpe_delta}")
+    if rpe_unit == "f" and float(rpe_delta) != int(rpe_delta):
+        raise ValueError(f"rpe_delta must be a whole number of frames for rpe_unit='f', got {rpe_delta}")
+
+
+def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff: float = 0.02,
+             rpe_delta: float = 1.0, rpe_unit: str = "m") -> EvalResult:
+    """Compare an estimated trajectory with ground truth.
+
+    Args:
+        est: estimated ``T_wb`` (N,4,4) at times ``t`` (N,), in the estimator's world frame.
+        gt: ground-truth ``T_wb`` (M,4,4) at times ``t`` (M,), in the ground-truth world frame.
+        align: how to map the estimate's world frame onto the ground truth's (:data:`ALIGN_MODES`).
+        max_diff: largest time difference (s) for associating an est pose with a gt pose.
+        rpe_delta: RPE pair spacing, in ``rpe_unit``.
+        rpe_unit: ``m`` (metres travelled along the ground truth) or ``f`` (matched frames). If no pair is
+            that far apart, ``1`` frame is used and ``rpe_fallback`` is set in the result.
+
+    Returns:
+        :class:`EvalResult` with ATE / RPE statistics and the matched, aligned trajectories.
+
+    Raises:
+        DataError: fewer than :data:`MIN_MATCHED_POSES` poses matched, or alignment is degenerate.
+        ValueError: invalid arguments.
+    """
+    _check_args(align, max_diff, rpe_delta, rpe_unit)
+    gt_sync, est_sync = _associate(est, gt, max_diff)
+    scale = _align(est_sync, gt_sync, align)
+
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((gt_sync, est_sync))
+    stat = metrics.StatisticsType
+    rpe_trans, rpe_rot, delta_used, unit_used, fell_back = _rpe(gt_sync, est_sync, rpe_delta, rpe_unit)
+
+    return EvalResult(
+        ate_rmse=float(ape.get_statistic(stat.rmse)),
+        ate_mean=float(ape.get_statistic(stat.mean)),
+        ate_median=float(ape.get_statistic(stat.median)),
+        ate_max=float(ape.get_statistic(stat.max)),
+        rpe_trans_rmse=rpe_trans,
+        rpe_rot_rmse_deg=rpe_rot,
+        n_matched=int(est_sync.num_poses),
+        n_est=len(est),
+        n_gt=len(gt),
+        align=align,
+        scale=scale,
+        rpe_delta=float(delta_used),
+        rpe_unit=unit_used,
+        rpe_fallback=fell_back,
+        est_aligned=from_evo(est_sync),
+        gt_matched=from_evo(gt_sync),
+    )
+
+
+def load_trajectory(path: str | Path) -> Trajectory:
+    """Load a trajectory from a TUM file, or the ground truth of a dataset folder.
+
+    A folder is opened with :func:`dvi_common.data.open.open_sequence` (any supported dataset layout).
+
+    Raises:
+        DataError: the path is missing, the file is malformed, or the dataset has no ground truth.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DataError("no such file or folder", path)
+    if path.is_file():
+        return read_tum(path)
+    from .data.open import open_sequence  # lazy: the dataset readers are heavy (OpenCV)
+
+    seq = open_sequence(path)
+    if seq.ground_truth is None or len(seq.ground_truth) == 0:
+        raise DataError("dataset has no ground-truth trajectory", path)
+    return seq.ground_truth

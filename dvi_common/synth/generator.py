@@ -1,0 +1,188 @@
+"""Synthetic visual-inertial sequences and training clips.
+
+Everything derives from one integer seed through independent ``SeedSequence`` streams (scene, trajectory,
+IMU, per-frame image noise), so a sequence is reproducible bit for bit and frames can be rendered in any
+order or in parallel workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..data.types import EUROC_IMU_NOISE, ImuData, ImuNoise, PinholeCamera
+from ..geometry import make_T
+from .imu import simulate_imu
+from .render import pixel_rays, render
+from .scene import Scene, random_scene
+from .textures import TextureBank, build_texture_bank
+from .trajectory import SmoothTrajectory
+
+HFOV_FOCAL_RATIO = 0.61
+"""fx / width: about EuRoC's 78 degree horizontal field of view."""
+STEREO_BASELINE_M = 0.11  # EuRoC's baseline
+R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+"""Body (x fwd, y left, z up) from optical camera (x right, y down, z fwd)."""
+T_BODY_CAM0_OFFSET = np.array([0.05, 0.03, -0.02])  # camera lever arm in body (m)
+FLIGHT_RADIUS_M = 1.6
+IMAGE_NOISE_STD = 1.5  # grey levels, before quantisation
+START_TIME_NS = 1_000_000_000  # first timestamp, nonzero like a real recording
+_STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
+
+
+@dataclass
+class SynthConfig:
+    """What to generate. Defaults: 20 Hz camera, 200 Hz IMU with EuRoC noise."""
+
+    seed: int = 0
+    duration: float = 30.0
+    motion: str = "slow"
+    stereo: bool = False
+    width: int = 376
+    height: int = 240
+    camera_rate_hz: float = 20.0
+    imu_rate_hz: float = 200.0
+    imu_noise: ImuNoise | None = field(default_factory=lambda: EUROC_IMU_NOISE)
+    image_noise_std: float = IMAGE_NOISE_STD
+    texture_seed: int = 0
+
+
+def _streams(seed: int) -> dict[str, np.random.SeedSequence]:
+    return dict(zip(_STREAMS, np.random.SeedSequence(seed).spawn(len(_STREAMS))))
+
+
+def rig_cameras(width: int, height: int, stereo: bool) -> list[PinholeCamera]:
+    """Ideal (undistorted, rectified) cameras of the synthetic rig."""
+    f = HFOV_FOCAL_RATIO * width
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    T_bc0 = make_T(R_BODY_CAM, T_BODY_CAM0_OFFSET)
+    cams = [PinholeCamera("cam0", width, height, f, f, cx, cy, np.zeros(4), T_bc0)]
+    if stereo:
+        T_bc1 = T_bc0 @ make_T(np.eye(3), [STEREO_BASELINE_M, 0.0, 0.0])
+        cams.append(PinholeCamera("cam1", width, height, f, f, cx, cy, np.zeros(4), T_bc1))
+    return cams
+
+
+class SyntheticWorld:
+    """Scene + trajectory + rig for one seed; renders frames on demand.
+
+    Attributes:
+        config, scene, trajectory, cameras, bank; exposure: per-sequence gain.
+    """
+
+    def __init__(self, config: SynthConfig):
+        self.config = config
+        s = _streams(config.seed)
+        self.bank: TextureBank = build_texture_bank(config.texture_seed)
+        self.trajectory = SmoothTrajectory(np.random.default_rng(s["trajectory"]), config.motion,
+                                           max_radius=FLIGHT_RADIUS_M)
+        self.scene: Scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M)
+        self.cameras = rig_cameras(config.width, config.height, config.stereo)
+        self.exposure = float(np.random.default_rng(s["exposure"]).uniform(0.75, 1.25))
+        self._image_seed = s["image"]
+        self._rays = pixel_rays(config.width, config.height, self.cameras[0].K)
+
+    def frame_times(self) -> np.ndarray:
+        """(F,) camera timestamps (s), on the IMU clock grid."""
+        c = self.config
+        n = int(np.floor(c.duration * c.camera_rate_hz + 1e-9)) + 1
+        return START_TIME_NS * 1e-9 + np.arange(n) / c.camera_rate_hz
+
+    def imu_times(self) -> np.ndarray:
+        c = self.config
+        n = int(np.floor(c.duration * c.imu_rate_hz + 1e-9)) + 1
+        return START_TIME_NS * 1e-9 + np.arange(n) / c.imu_rate_hz
+
+    def local_time(self, t: np.ndarray) -> np.ndarray:
+        """Seconds since the trajectory origin for absolute times ``t``."""
+        return np.asarray(t) - START_TIME_NS * 1e-9
+
+    def body_pose(self, t: np.ndarray) -> np.ndarray:
+        """(N,4,4) ``T_wb`` at absolute times ``t``."""
+        return self.trajectory.pose(self.local_time(t))
+
+    def imu(self, noisy: bool = True) -> tuple[ImuData, np.ndarray, np.ndarray]:
+        """IMU over the whole sequence and the true biases; ``noisy=False`` gives exact measurements."""
+        t = self.imu_times()
+        rng = np.random.default_rng(_streams(self.config.seed)["imu"])
+        data, bg, ba = simulate_imu(self.trajectory, self.local_time(t),
+                                    self.config.imu_noise if noisy else None, rng)
+        data.t = t
+        return data, bg, ba
+
+    def render_view(self, t: float, cam_index: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free radiance (H,W) float32 (exposure applied) and z-depth (H,W) of a camera at time t."""
+        cam = self.cameras[cam_index]
+        T_wc = self.body_pose(np.array([t]))[0] @ cam.T_bc
+        rad, depth = render(self.scene, self.bank, T_wc, cam.K, cam.width, cam.height, self._rays)
+        return rad * self.exposure, depth
+
+    def render_frame(self, index: int, t: float) -> tuple[list[np.ndarray], np.ndarray]:
+        """Grey uint8 images for every camera and cam0's z-depth (metres) for frame ``index``."""
+        images, depth0 = [], None
+        for k in range(len(self.cameras)):
+            rad, depth = self.render_view(t, k)
+            rng = np.random.default_rng(np.random.SeedSequence(
+                self._image_seed.entropy, spawn_key=self._image_seed.spawn_key + (index, k)))
+            img = rad * 255.0 + rng.normal(0.0, self.config.image_noise_std, rad.shape)
+            images.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+            if k == 0:
+                depth0 = depth
+        return images, depth0
+
+
+@dataclass
+class Clip:
+    """A short training clip rendered in memory.
+
+    Attributes:
+        images: (N,H,W) float32 grey in [0,1]; depths: (N,H,W) float32 z-depth (m).
+        T_wc: (N,4,4) camera poses; T_wb: (N,4,4) body poses; T_bc: (4,4).
+        K: (3,3); times: (N,) s; velocities: (N,3) world-frame body velocity.
+        imu: IMU samples from the first to the last frame; gyro_bias, accel_bias: (M,3) true biases.
+    """
+
+    images: np.ndarray
+    depths: np.ndarray
+    T_wc: np.ndarray
+    T_wb: np.ndarray
+    T_bc: np.ndarray
+    K: np.ndarray
+    times: np.ndarray
+    velocities: np.ndarray
+    imu: ImuData
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+
+
+def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 128,
+                motion: str | None = None, frame_step: int | None = None, noisy_imu: bool = True) -> Clip:
+    """Render an ``n_frames`` clip from a fresh random world (scene, textures, motion all from ``seed``).
+
+    Args:
+        seed: world seed; training draws a new one per step, evaluation uses held-out seeds.
+        motion: ``slow`` / ``fast`` or None to draw one.
+        frame_step: camera frames (at 20 Hz) between clip frames, or None to draw 1..4.
+    """
+    rng = np.random.default_rng([seed, 7919])
+    motion = motion or str(rng.choice(["slow", "fast"]))
+    step = frame_step or int(rng.integers(1, 5))
+    cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * step / 20.0 + 0.5, motion=motion, width=width,
+                      height=height, image_noise_std=float(rng.uniform(0.5, 3.0)),
+                      texture_seed=int(rng.integers(0, 4)))
+    world = SyntheticWorld(cfg)
+    t_start = START_TIME_NS * 1e-9 + int(rng.integers(0, 8)) / cfg.camera_rate_hz
+    times = t_start + np.arange(n_frames) * step / cfg.camera_rate_hz
+    imgs, deps = [], []
+    for i, t in enumerate(times):
+        images, depth = world.render_frame(i, float(t))
+        imgs.append(images[0].astype(np.float32) / 255.0)
+        deps.append(depth)
+    T_wb = world.body_pose(times)
+    imu, bg, ba = world.imu(noisy=noisy_imu)
+    m = (imu.t >= times[0] - 1e-9) & (imu.t <= times[-1] + 1e-9)
+    vel = world.trajectory.position(world.local_time(times), order=1)
+    T_bc = world.cameras[0].T_bc
+    return Clip(np.stack(imgs), np.stack(deps), T_wb @ T_bc, T_wb, T_bc, world.cameras[0].K, times, vel,
+                ImuData(imu.t[m], imu.gyro[m], imu.accel[m]), bg[m], ba[m])
