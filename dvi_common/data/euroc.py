@@ -36,7 +36,8 @@ class EurocOptions:
         stereo: deliver ``cam0`` and ``cam1`` (rectified pair) if both exist; else ``cam0`` only.
         undistort: undistort (and rectify for stereo); False delivers raw images with raw calibration.
         resolution: ``(width, height)`` to resize to, or None to keep the (rectified) size.
-        rectify_alpha: OpenCV free-scaling parameter: 0 keeps only valid pixels, 1 keeps all source pixels.
+        rectify_alpha: stereo rectification free scaling (OpenCV): 0 keeps only valid pixels, 1 keeps all
+            source pixels. Mono undistortion keeps the source intrinsics.
     """
 
     stereo: bool = True
@@ -162,7 +163,8 @@ class EurocSequence(Sequence):
             self.frame_times = np.zeros(0)
             if ts_file.is_file():
                 tab = read_table(ts_file, n_numeric=1)
-                self.frame_times = ns_to_s(tab.first, tab.path, tab.lines)
+                t = ns_to_s(tab.first, tab.path, tab.lines)
+                self.frame_times = t[check_increasing(t, tab.path, tab.lines)]
                 self.raw_camera_counts["cam0"] = 0
             return
         if not self.options.stereo:
@@ -186,6 +188,7 @@ class EurocSequence(Sequence):
         else:
             self.frame_times = t0
             self._paths = {"cam0": p0}
+        self._raw_size = {n: (raw[n].width, raw[n].height) for n in names}
         self._setup_undistortion([raw[n] for n in names])
 
     def _setup_undistortion(self, raw: list[PinholeCamera]) -> None:
@@ -200,7 +203,8 @@ class EurocSequence(Sequence):
             if not np.any(c.distortion):
                 cams, self._maps = [c], {c.name: None}
             else:
-                K_new, _ = cv2.getOptimalNewCameraMatrix(c.K, c.distortion, size, opts.rectify_alpha, size)
+                # keep K: the undistorted image stays square-pixelled like the source (DROID/Kimera do too)
+                K_new = c.K
                 self._maps[c.name] = cv2.initUndistortRectifyMap(c.K, c.distortion, None, K_new, size,
                                                                  cv2.CV_32FC1)
                 cams = [PinholeCamera(c.name, c.width, c.height, K_new[0, 0], K_new[1, 1], K_new[0, 2],
@@ -247,7 +251,10 @@ class EurocSequence(Sequence):
         if (d / "sensor.yaml").is_file():
             scale = float(load_euroc_yaml(d / "sensor.yaml").get("depth_scale", scale))
         tab = read_table(d / "data.csv", n_numeric=1, text_cols=1, sep=",")
-        ns = np.array([int(s) for s in tab.first], dtype=np.int64)
+        # match on the same float -> ns rounding as frame_times (ns_to_s); the raw ns of ~1.4e18 stamps
+        # does not survive a float64 round trip, so comparing it with round(frame_times * 1e9) would miss
+        t = ns_to_s(tab.first, tab.path, tab.lines)
+        ns = np.round(t * 1e9).astype(np.int64)
         by_ns = {int(n): d / "data" / e[0] for n, e in zip(ns, tab.extra)}
         frame_ns = np.round(self.frame_times * 1e9).astype(np.int64)
         self._depth_paths = [by_ns.get(int(n)) for n in frame_ns]
@@ -260,7 +267,9 @@ class EurocSequence(Sequence):
         if (d / "sensor.yaml").is_file():
             T_BS = _T_BS(load_euroc_yaml(d / "sensor.yaml"), d / "sensor.yaml")
         if (d / "data.csv").is_file():
-            tab = read_table(d / "data.csv", n_numeric=8, sep=",")
+            tab = read_table(d / "data.csv", sep=",")  # 8 (pose) or 17 (+ v, bg, ba) columns
+            if tab.values.shape[1] < 8:
+                raise DataError("ground truth needs at least 8 columns (t, p, q)", tab.path)
             t = ns_to_s(tab.first, tab.path, tab.lines)
             keep = check_increasing(t, tab.path, tab.lines)
             v, t = tab.values[keep], t[keep]
@@ -296,7 +305,11 @@ class EurocSequence(Sequence):
             raise IndexError(f"frame {index} out of range 0..{len(self) - 1}")
         images = {}
         for cam in self.cameras:
-            img = self._read_image(self._paths[cam.name][index])
+            path = self._paths[cam.name][index]
+            img = self._read_image(path)
+            if img.shape[:2] != self._raw_size[cam.name][::-1]:
+                raise DataError(f"image is {img.shape[1]}x{img.shape[0]}, sensor.yaml says "
+                                f"{self._raw_size[cam.name][0]}x{self._raw_size[cam.name][1]}", path)
             m = self._maps.get(cam.name)
             if m is not None:
                 img = cv2.remap(img, m[0], m[1], cv2.INTER_LINEAR)

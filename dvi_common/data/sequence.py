@@ -26,7 +26,7 @@ class Sequence(ABC):
         imu: IMU samples or ``None``.
         imu_noise: IMU noise parameters or ``None``.
         ground_truth: world-from-body trajectory or ``None``.
-        raw_camera_counts: camera name -> number of images listed by the source (before pairing).
+        raw_camera_counts: camera name -> number of images present in the source (before stereo pairing).
     """
 
     name: str

@@ -57,6 +57,9 @@ def read_table(path: str | Path, n_numeric: int | None = None, text_cols: int = 
             if len(parts) < need:
                 raise DataError(f"expected {need} columns, found {len(parts)}", path, lineno)
             num = parts[: need - text_cols]
+            if n_numeric is None and rows and len(num) != len(rows[0]):
+                raise DataError(f"expected {len(rows[0]) + text_cols} columns (as on line {lines[0]}), "
+                                f"found {len(parts)}", path, lineno)
             try:
                 vals = [float(p) for p in num]
             except ValueError:
@@ -102,7 +105,7 @@ def ns_to_s(stamps: list[str], path: Path, lines: np.ndarray) -> np.ndarray:
     out = np.empty(len(stamps))
     for i, s in enumerate(stamps):
         try:
-            out[i] = int(s) * 1e-9
+            out[i] = int(s) / 10**9  # exact integer division rounds once
         except ValueError:
             try:
                 out[i] = float(s) * 1e-9

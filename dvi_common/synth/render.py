@@ -26,6 +26,35 @@ def pixel_rays(width: int, height: int, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.ones_like(x)], axis=1)
 
 
+_UNIT_CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1)  # (3,8)
+_WINDOW_MARGIN_PX = 2
+
+
+def _screen_window(scene: Scene, b: int, T_wc: np.ndarray, K: np.ndarray, width: int,
+                   height: int) -> tuple[slice, slice] | None:
+    """Pixel rectangle (rows, cols) that box ``b`` can cover, None if it is off screen or behind.
+
+    A box with corners behind the camera may still cover any pixel, so it gets the whole image.
+    """
+    R, c, h = scene.R[b], scene.center[b], scene.half[b]
+    cw = c[:, None] + R @ (h[:, None] * _UNIT_CORNERS)
+    pc = T_wc[:3, :3].T @ (cw - T_wc[:3, 3:4])
+    z = pc[2]
+    if np.all(z <= 0):
+        return None
+    if np.any(z <= _EPS_T):
+        return slice(None), slice(None)
+    u = K[0, 0] * pc[0] / z + K[0, 2]
+    v = K[1, 1] * pc[1] / z + K[1, 2]
+    u0 = max(int(np.floor(u.min())) - _WINDOW_MARGIN_PX, 0)
+    u1 = min(int(np.ceil(u.max())) + _WINDOW_MARGIN_PX + 1, width)
+    v0 = max(int(np.floor(v.min())) - _WINDOW_MARGIN_PX, 0)
+    v1 = min(int(np.ceil(v.max())) + _WINDOW_MARGIN_PX + 1, height)
+    if u0 >= u1 or v0 >= v1:
+        return None
+    return slice(v0, v1), slice(u0, u1)
+
+
 def render(scene: Scene, bank: TextureBank, T_wc: np.ndarray, K: np.ndarray, width: int, height: int,
            rays_c: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Render one view.
@@ -41,55 +70,52 @@ def render(scene: Scene, bank: TextureBank, T_wc: np.ndarray, K: np.ndarray, wid
     if rays_c is None:
         rays_c = pixel_rays(width, height, K)
     R_wc, o = T_wc[:3, :3], T_wc[:3, 3]
-    dT = R_wc @ rays_c.T  # (3,N) world directions, unnormalised (camera z component = 1)
-    n = dT.shape[1]
-    best_t = np.full(n, np.inf)
-    best_box = np.full(n, -1, dtype=np.int64)
-    best_axis = np.zeros(n, dtype=np.int64)
-    best_pos = np.zeros(n, dtype=bool)
-    corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1)  # (3,8) unit-box corners
+    dT = (R_wc @ rays_c.T).reshape(3, height, width)  # world directions, unnormalised (camera z = 1)
+    best_t = np.full((height, width), np.inf)
+    best_box = np.full((height, width), -1, dtype=np.int64)
+    best_axis = np.zeros((height, width), dtype=np.int64)
+    best_pos = np.zeros((height, width), dtype=bool)
 
     for b in range(scene.n_boxes):
         Rb = scene.R[b]
         h = scene.half[b]
-        if b > 0:
-            # cull boxes entirely behind the camera (all corners have negative camera z)
-            cw = scene.center[b][:, None] + Rb @ (h[:, None] * corners)
-            if np.all(R_wc[:, 2] @ (cw - o[:, None]) < 0):
-                continue
+        win = (slice(None), slice(None)) if b == 0 else _screen_window(scene, b, T_wc, K, width, height)
+        if win is None:
+            continue
         ol = Rb.T @ (o - scene.center[b])
-        dl = Rb.T @ dT  # (3,N), component-major keeps every row contiguous
+        sub = dT[(slice(None),) + win]
+        dl = np.einsum("ji,jhw->ihw", Rb, sub)  # Rb^T d, component-major keeps every row contiguous
         dl[np.abs(dl) < _DIR_EPS] = _DIR_EPS
         inv = 1.0 / dl
-        t1 = (-h - ol)[:, None] * inv
-        t2 = (h - ol)[:, None] * inv
+        t1 = (-h - ol)[:, None, None] * inv
+        t2 = (h - ol)[:, None, None] * inv
         if b == 0:  # the room: we are inside, take the exit point
-            tf = np.maximum(t1, t2)
-            t = np.minimum(np.minimum(tf[0], tf[1]), tf[2])
+            cand = np.maximum(t1, t2)
+            t = np.minimum(np.minimum(cand[0], cand[1]), cand[2])
             hit = t > _EPS_T
-            cand = tf
         else:
-            tn = np.minimum(t1, t2)
-            t = np.maximum(np.maximum(tn[0], tn[1]), tn[2])
+            cand = np.minimum(t1, t2)
+            t = np.maximum(np.maximum(cand[0], cand[1]), cand[2])
             t_out = np.minimum(np.minimum(np.maximum(t1[0], t2[0]), np.maximum(t1[1], t2[1])),
                                np.maximum(t1[2], t2[2]))
             hit = (t <= t_out) & (t > _EPS_T)
-            cand = tn
-        better = hit & (t < best_t)
+        bt = best_t[win]
+        better = hit & (t < bt)
         if not better.any():
             continue
-        idx = np.nonzero(better)[0]
-        ti = t[idx]
+        ti = t[better]
         # the face axis is the one whose slab distance equals the hit distance
-        axis = np.where(cand[0, idx] == ti, 0, np.where(cand[1, idx] == ti, 1, 2))
-        best_t[idx] = ti
-        best_box[idx] = b
-        best_axis[idx] = axis
-        dax = dl[axis, idx]
+        axis = np.where(cand[0][better] == ti, 0, np.where(cand[1][better] == ti, 1, 2))
+        bt[better] = ti
+        best_box[win][better] = b
+        best_axis[win][better] = axis
+        dax = np.where(axis == 0, dl[0][better], np.where(axis == 1, dl[1][better], dl[2][better]))
         # which face of that axis: for the exit face the ray moves towards it, for the entry face away
-        best_pos[idx] = (dax > 0) if b == 0 else (dax < 0)
+        best_pos[win][better] = (dax > 0) if b == 0 else (dax < 0)
 
-    d = dT.T
+    best_t, best_box, best_axis, best_pos = (a.ravel() for a in (best_t, best_box, best_axis, best_pos))
+    n = best_t.size
+    d = dT.reshape(3, -1).T
     miss = best_box < 0
     if miss.any():  # cannot happen inside a closed room; guard against a camera placed outside
         best_t[miss] = 1e3

@@ -1,0 +1,81 @@
+"""The ``dvi-slam`` console script end to end: synth -> info --json -> eval --json, and bad-input exits."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dvi_common.cli import EXIT_BAD_INPUT
+from dvi_common.data.euroc import EurocSequence
+from dvi_common.trajectory_io import write_tum
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "dvi_common.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+@pytest.fixture(scope="module")
+def synth_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "seq"
+    r = _cli("synth", str(out), "--seed", "3", "--duration", "1.5", "--stereo", "--width", "128",
+             "--height", "80", "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_synth_then_info_json(synth_dir):
+    r = _cli("info", str(synth_dir), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["cameras"] == {"cam0": 31, "cam1": 31}
+    assert info["imu_samples"] == 301
+    assert info["duration_s"] == pytest.approx(1.5)
+    assert info["has_ground_truth"] is True
+    assert info["resolution"] == [128, 80]
+
+
+def test_eval_json_gt_is_zero_and_perturbed_is_known(synth_dir, tmp_path):
+    gt = EurocSequence(synth_dir).ground_truth
+    est = tmp_path / "est.tum"
+    write_tum(est, gt)
+    r = _cli("eval", str(est), str(synth_dir), "--json", "--align", "se3")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["ate_rmse"] < 1e-6 and out["rpe_trans_rmse"] < 1e-6 and out["n_matched"] == len(gt)
+    assert Path(out["plot"]).is_file()
+    # a constant offset survives "none" alignment exactly
+    T = gt.T.copy()
+    T[:, 0, 3] += 0.1
+    write_tum(est, type(gt)(gt.t, T))
+    r = _cli("eval", str(est), str(synth_dir), "--json", "--align", "none", "--no-plot")
+    assert json.loads(r.stdout)["ate_rmse"] == pytest.approx(0.1, abs=1e-6)
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason=f"shared EuRoC data not found at {SHARED}")
+def test_info_on_real_euroc():
+    r = _cli("info", str(SHARED / "euroc_V1_01_excerpt"), "--json")
+    info = json.loads(r.stdout)
+    assert info["cameras"] == {"cam0": 95, "cam1": 95} and info["imu_samples"] == 29120
+    assert "4 row(s) list images that do not exist" in r.stderr
+
+
+def test_bad_input_exits_with_clear_error(tmp_path):
+    r = _cli("info", str(tmp_path))
+    assert r.returncode == EXIT_BAD_INPUT and "error:" in r.stderr and str(tmp_path) in r.stderr
+    bad = tmp_path / "bad.tum"
+    bad.write_text("0 0 0 0 0 0 0 1\n1 0 0 nan 0 0 0 1\n")
+    r = _cli("eval", str(bad), str(bad), "--json")
+    assert r.returncode == EXIT_BAD_INPUT and f"{bad}:2" in r.stderr
+    unordered = tmp_path / "unordered.tum"
+    unordered.write_text("".join(f"{t} 0 0 0 0 0 0 1\n" for t in (0.0, 2.0, 1.0)))
+    r = _cli("eval", str(unordered), str(unordered))
+    assert r.returncode == EXIT_BAD_INPUT and f"{unordered}:3" in r.stderr
+    r = _cli("synth", str(tmp_path / "x"), "--duration", "-1")
+    assert r.returncode == EXIT_BAD_INPUT
