@@ -1,0 +1,118 @@
+"""Typed payloads passed between pipeline modules (Kimera-style), independent of the transport.
+
+The in-memory transport passes these objects as they are; the zenoh transport serialises them with the
+protobuf schemas in ``proto/`` (``dvi_common.transport.codec`` converts both ways). Every payload carries
+``stream_id``, ``seq`` (per-stream sequence number, gaps are detected by the receiver) and ``stamp`` (s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Header:
+    """Identification common to every message."""
+
+    stream_id: str
+    seq: int
+    stamp: float
+
+
+@dataclass
+class CameraFramePayload:
+    """player -> frontend: one rig frame. images: camera name -> (H,W) uint8."""
+
+    header: Header
+    frame_index: int
+    images: dict[str, np.ndarray]
+    depth: np.ndarray | None = None
+
+
+@dataclass
+class ImuBatchPayload:
+    """player -> frontend/backend: IMU samples t (N,), gyro (N,3) rad/s, accel (N,3) m/s^2, body frame."""
+
+    header: Header
+    t: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+
+
+@dataclass
+class TrackedFeaturesPayload:
+    """classic frontend -> backend: feature tracks observed in one frame.
+
+    Attributes:
+        frame_index, t: the frame.
+        is_keyframe: whether the backend should add a state for this frame.
+        track_ids: (M,) int64 persistent track ids.
+        uv_left: (M,2) float pixel coordinates in the (undistorted, rectified) left camera.
+        uv_right: (M,2) pixel coordinates in the right camera, NaN where no stereo match.
+    """
+
+    header: Header
+    frame_index: int
+    t: float
+    is_keyframe: bool
+    track_ids: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+
+
+@dataclass
+class StatePayload:
+    """backend -> frontend / recorder: current estimate of the keyframes in the window.
+
+    Attributes:
+        frame_indices: (K,) keyframe indices; times: (K,) s.
+        T_wb: (K,4,4) poses; velocities: (K,3) world frame; gyro_bias, accel_bias: (K,3).
+        depths: optional keyframe index -> (h,w) inverse depth (learned system).
+    """
+
+    header: Header
+    frame_indices: np.ndarray
+    times: np.ndarray
+    T_wb: np.ndarray
+    velocities: np.ndarray
+    gyro_bias: np.ndarray
+    accel_bias: np.ndarray
+    depths: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass
+class StatusPayload:
+    """Any process -> all: lifecycle and errors (``state`` in starting|running|finished|error)."""
+
+    header: Header
+    process: str
+    state: str
+    message: str = ""
+
+
+@dataclass
+class DenseFactorPacketPayload:
+    """learned frontend -> backend: network output of one GRU iteration over the edges (i, j).
+
+    Attributes:
+        iteration: GRU iteration k within the current update (the backend answers with a state).
+        ii, jj: (E,) int64 source / target keyframe (frame index) of each edge.
+        target: (E,h,w,2) float32 target correspondences on the 1/8 grid (pixels).
+        weight: (E,h,w,2) float32 re-projection confidences w^r.
+        feature_weight: optional (E,h,w) or (E,h,w,1) feature-metric weights w^f.
+        appearance: keyframe index -> (C,H,W) full-resolution appearance features (only keyframes the
+            backend has not received yet need to be sent).
+        imu_weight: optional (E,) IMU confidence w^u per edge.
+    """
+
+    header: Header
+    iteration: int
+    ii: np.ndarray
+    jj: np.ndarray
+    target: np.ndarray
+    weight: np.ndarray
+    feature_weight: np.ndarray | None = None
+    appearance: dict[int, np.ndarray] = field(default_factory=dict)
+    imu_weight: np.ndarray | None = None

@@ -1,0 +1,88 @@
+"""Dense projective geometry on the 1/8-resolution grid, with analytic Jacobians (DROID style).
+
+Poses are camera-from-world ``G = T_cw`` (N,4,4). A grid point ``x_i = (u, v)`` of keyframe i with inverse
+depth ``d`` is the homogeneous point ``X = (x, y, 1, d)`` with normalised ``x = (u - cx)/fx``; then
+``X_j = G_j G_i^-1 X`` and ``x_j = proj(X_j)``. Jacobians are for left perturbations ``G <- exp(xi) G``
+with tangents ``[translation, rotation]``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import lie_torch as lie
+
+MIN_Z = 0.1
+"""Points whose homogeneous z falls below this in the target camera are invalid (behind / too close)."""
+
+
+def coords_grid(h: int, w: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """(h,w,2) pixel coordinates ``(u, v)`` of the grid."""
+    v, u = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
+                          torch.arange(w, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([u, v], -1)
+
+
+def iproj(disps: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
+    """Homogeneous points (...,h,w,4) from inverse depths (...,h,w); ``intr`` = (fx, fy, cx, cy)."""
+    h, w = disps.shape[-2:]
+    g = coords_grid(h, w, disps.dtype, disps.device)
+    x = (g[..., 0] - intr[2]) / intr[0]
+    y = (g[..., 1] - intr[3]) / intr[1]
+    ones = torch.ones_like(disps)
+    return torch.stack([x.expand_as(disps), y.expand_as(disps), ones, disps], -1)
+
+
+def proj(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
+    """Pixel coordinates (...,2) of homogeneous points (...,4)."""
+    Z = torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
+    return torch.stack([intr[0] * X[..., 0] / Z + intr[2], intr[1] * X[..., 1] / Z + intr[3]], -1)
+
+
+def proj_jacobian(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
+    """(...,2,4) derivative of :func:`proj` with respect to the homogeneous point."""
+    Z = torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
+    zero = torch.zeros_like(Z)
+    r0 = torch.stack([intr[0] / Z, zero, -intr[0] * X[..., 0] / Z**2, zero], -1)
+    r1 = torch.stack([zero, intr[1] / Z, -intr[1] * X[..., 1] / Z**2, zero], -1)
+    return torch.stack([r0, r1], -2)
+
+
+def point_action_jacobian(X: torch.Tensor) -> torch.Tensor:
+    """(...,4,6) derivative of ``exp(xi) X`` at xi = 0: ``[[W I, -[X]x], [0, 0]]``."""
+    W = X[..., 3]
+    zero = torch.zeros_like(W)
+    x, y, z = X[..., 0], X[..., 1], X[..., 2]
+    rows = [
+        [W, zero, zero, zero, z, -y],
+        [zero, W, zero, -z, zero, x],
+        [zero, zero, W, y, -x, zero],
+        [zero] * 6,
+    ]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+def projective_transform(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch.Tensor,
+                         jj: torch.Tensor, jacobian: bool = False):
+    """Project every grid point of keyframes ``ii`` into keyframes ``jj``.
+
+    Args:
+        G: (N,4,4) camera-from-world poses; disps: (N,h,w) inverse depths; intr: (4,) grid intrinsics.
+        ii, jj: (E,) edge source / target indices.
+    Returns:
+        coords (E,h,w,2), valid (E,h,w) float mask, and if ``jacobian``: Ji, Jj (E,h,w,2,6), Jz (E,h,w,2)
+        (derivatives of coords w.r.t. the pose of i, the pose of j, and the inverse depth of i).
+    """
+    X0 = iproj(disps[ii], intr)
+    Gij = G[jj] @ lie.inv(G[ii])
+    X1 = torch.einsum("eab,ehwb->ehwa", Gij, X0)
+    coords = proj(X1, intr)
+    valid = ((X1[..., 2] > MIN_Z) & (X0[..., 2] > MIN_Z)).to(disps.dtype)
+    if not jacobian:
+        return coords, valid
+    Jp = proj_jacobian(X1, intr)  # (E,h,w,2,4)
+    Jj = Jp @ point_action_jacobian(X1)  # (E,h,w,2,6)
+    # G_j G_i^-1 exp(-xi_i) = exp(-Ad(G_ij) xi_i) G_j G_i^-1
+    Ji = -torch.einsum("ehwab,ebc->ehwac", Jj, lie.adjoint(Gij))
+    Jz = torch.einsum("ehwab,eb->ehwa", Jp, Gij[:, :, 3])
+    return coords, valid, Ji, Jj, Jz

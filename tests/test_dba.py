@@ -1,0 +1,148 @@
+"""Torch DBA mirror: analytic Jacobians vs numerical differentiation, convergence, gradcheck."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from frontend import lie_torch as lie
+from frontend.dba import DbaSettings, dba_step, linearise, reprojection_cost
+from frontend.projective import projective_transform
+
+torch.set_default_dtype(torch.float64)
+
+
+def _problem(seed=0, n=4, h=6, w=8, noise=0.0):
+    g = torch.Generator().manual_seed(seed)
+    intr = torch.tensor([6.0, 6.0, (w - 1) / 2, (h - 1) / 2])
+    xi = torch.cat([0.15 * torch.randn(n, 3, generator=g), 0.05 * torch.randn(n, 3, generator=g)], -1)
+    xi[0] = 0
+    G = lie.se3_exp(xi)
+    disps = 0.3 + 0.4 * torch.rand(n, h, w, generator=g)
+    ii, jj = zip(*[(i, j) for i in range(n) for j in range(n) if i != j])
+    return G, disps, intr, torch.tensor(ii), torch.tensor(jj), g
+
+
+def test_se3_exp_log_and_adjoint():
+    g = torch.Generator().manual_seed(1)
+    xi = 0.3 * torch.randn(5, 6, generator=g)
+    T = lie.se3_exp(xi)
+    assert torch.allclose(lie.so3_log(T[:, :3, :3]), xi[:, 3:], atol=1e-9)
+    assert torch.allclose(lie.inv(T) @ T, torch.eye(4).expand(5, 4, 4), atol=1e-12)
+    eta = 0.1 * torch.randn(5, 6, generator=g)
+    lhs = T @ lie.se3_exp(eta) @ lie.inv(T)
+    rhs = lie.se3_exp((lie.adjoint(T) @ eta[..., None])[..., 0])
+    assert torch.allclose(lhs, rhs, atol=1e-10)
+    tiny = lie.se3_exp(torch.full((1, 6), 1e-9))
+    assert torch.isfinite(tiny).all()
+
+
+def test_projective_jacobians_match_numerical():
+    G, disps, intr, ii, jj, _ = _problem()
+    coords, _, Ji, Jj, Jz = projective_transform(G, disps, intr, ii, jj, jacobian=True)
+    eps = 1e-6
+    for k in range(6):
+        d = torch.zeros(6)
+        d[k] = eps
+        for which, J in (("i", Ji), ("j", Jj)):
+            Gp, Gm = G.clone(), G.clone()
+            idx = ii if which == "i" else jj
+            # perturb each edge's own pose: do one edge at a time to keep poses shared correctly
+            for e in range(len(ii)):
+                Gp, Gm = G.clone(), G.clone()
+                Gp[idx[e]] = lie.se3_exp(d) @ G[idx[e]]
+                Gm[idx[e]] = lie.se3_exp(-d) @ G[idx[e]]
+                cp, _ = projective_transform(Gp, disps, intr, ii[e:e + 1], jj[e:e + 1])
+                cm, _ = projective_transform(Gm, disps, intr, ii[e:e + 1], jj[e:e + 1])
+                num = (cp - cm)[0] / (2 * eps)
+                assert torch.allclose(J[e, ..., k], num, atol=1e-6), (which, k, e)
+    dp, dm = disps + 1e-6, disps - 1e-6
+    num = (projective_transform(G, dp, intr, ii, jj)[0] - projective_transform(G, dm, intr, ii, jj)[0]) / 2e-6
+    assert torch.allclose(Jz, num, atol=1e-6)
+
+
+def _fm_numeric_check(feats, seed):
+    G, disps, intr, ii, jj, _ = _problem(seed=seed)
+    fweight = torch.ones(len(ii), *disps.shape[1:])
+    _, W, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, feats=feats, fweight=fweight)
+    eps = 1e-6
+    out = []
+    for e in (0, 3, 7):
+        for k in range(6):
+            for which, J in (("i", Ji), ("j", Jj)):
+                d = torch.zeros(6)
+                d[k] = eps
+                idx = int(ii[e] if which == "i" else jj[e])
+                Gp, Gm = G.clone(), G.clone()
+                Gp[idx] = lie.se3_exp(d) @ G[idx]
+                Gm[idx] = lie.se3_exp(-d) @ G[idx]
+                rp = linearise(Gp, disps, intr, ii[e:e + 1], jj[e:e + 1], feats=feats, fweight=fweight[:1])[0]
+                rm = linearise(Gm, disps, intr, ii[e:e + 1], jj[e:e + 1], feats=feats, fweight=fweight[:1])[0]
+                num = -(rp - rm)[0] / (2 * eps)  # J is the derivative of the subtracted prediction
+                m = W[e] > 0
+                out.append((J[e, ..., k][m], num[m]))
+        dp, dm = disps.clone(), disps.clone()
+        dp[ii[e]] += eps
+        dm[ii[e]] -= eps
+        rp = linearise(G, dp, intr, ii[e:e + 1], jj[e:e + 1], feats=feats, fweight=fweight[:1])[0]
+        rm = linearise(G, dm, intr, ii[e:e + 1], jj[e:e + 1], feats=feats, fweight=fweight[:1])[0]
+        m = W[e] > 0
+        out.append((Jz[e][m], (-(rp - rm)[0] / (2 * eps))[m]))
+    return out
+
+
+def _full_res_grid(n, h, w):
+    return torch.meshgrid(torch.arange(8 * h, dtype=torch.float64), torch.arange(8 * w, dtype=torch.float64),
+                          indexing="ij")
+
+
+def test_feature_metric_jacobians_exact_for_linear_features():
+    """Affine feature maps: bilinear sampling and central differences are exact, so J must match 1e-6."""
+    yy, xx = _full_res_grid(4, 6, 8)
+    feats = torch.stack([torch.stack([0.02 * xx - 0.03 * yy + k, -0.01 * xx + 0.015 * yy]) for k in range(4)])
+    for analytic, numeric in _fm_numeric_check(feats, seed=2):
+        assert torch.allclose(analytic, numeric, atol=1e-6)
+
+
+def test_feature_metric_jacobians_smooth_features():
+    """Smooth non-linear features: agreement up to bilinear interpolation error (a few percent)."""
+    yy, xx = _full_res_grid(4, 6, 8)
+    feats = torch.stack([torch.stack([torch.sin(0.03 * xx + 0.02 * yy + k), torch.cos(0.015 * xx - 0.035 * yy + k)])
+                         for k in range(4)])
+    errs, scale = [], []
+    for analytic, numeric in _fm_numeric_check(feats, seed=5):
+        errs.append((analytic - numeric).abs())
+        scale.append(numeric.abs())
+    err, ref = torch.cat(errs), torch.cat(scale)
+    assert err.median() < 0.05 * ref.median() and err.max() < 0.25 * ref.max()
+
+
+def test_converges_to_ground_truth_noise_free():
+    G_gt, d_gt, intr, ii, jj, g = _problem(seed=3, n=5, h=10, w=12)
+    target, _ = projective_transform(G_gt, d_gt, intr, ii, jj)
+    weight = torch.ones_like(target)
+    xi = 0.03 * torch.randn(5, 6, generator=g)
+    xi[:2] = 0
+    G = lie.se3_exp(xi) @ G_gt
+    disps = d_gt * (1 + 0.2 * torch.randn(d_gt.shape, generator=g)).clamp(0.5, 1.5)
+    s = DbaSettings(lm=1e-4, ep=1e-6, eta=1e-8)
+    c0 = reprojection_cost(G, disps, intr, ii, jj, target, weight)
+    for _ in range(15):
+        G, disps = dba_step(G, disps, intr, ii, jj, n_fixed=2, target=target, weight=weight, settings=s)
+    assert reprojection_cost(G, disps, intr, ii, jj, target, weight) < 1e-12 * max(1.0, float(c0))
+    assert torch.allclose(G, G_gt, atol=1e-7)
+    assert torch.allclose(disps, d_gt, atol=1e-6)
+
+
+def test_gradcheck_small_problem():
+    G, disps, intr, ii, jj, g = _problem(seed=4, n=3, h=3, w=4)
+    target, _ = projective_transform(G, disps, intr, ii, jj)
+    target = (target + 0.05 * torch.randn(target.shape, generator=g)).requires_grad_()
+    weight = (0.5 + torch.rand(target.shape, generator=g)).requires_grad_()
+
+    def f(t, wgt):
+        Gn, dn = dba_step(G, disps, intr, ii, jj, n_fixed=1, target=t, weight=wgt)
+        Gn, dn = dba_step(Gn, dn, intr, ii, jj, n_fixed=1, target=t, weight=wgt)
+        return Gn[1:, :3, :].reshape(-1), dn.reshape(-1)
+
+    assert torch.autograd.gradcheck(f, (target, weight), eps=1e-6, atol=1e-5)
