@@ -72,6 +72,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from frontend.net.config import net_config_from
+    from frontend.train.trainer import Trainer, load_config_file, train_config_from
+
+    net_d, train_d = load_config_file(args.config)
+    tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
+                             init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after)
+    trainer = Trainer(args.out, tcfg, net_config_from(net_d))
+    step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
+    if not args.no_plot:
+        from frontend.train.plots import plot_training_log
+
+        plot_training_log(Path(args.out) / "log.csv", Path(args.out) / "loss.png")
+    print(f"stage {tcfg.stage}: step {step} of {tcfg.steps}; checkpoint {Path(args.out) / 'last.pt'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -105,6 +122,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-plot", action="store_true")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
+    t = sub.add_parser("train", help="train the DVI network (stage 1, 2 or 3), resumable")
+    t.add_argument("--stage", type=int, choices=[1, 2, 3], required=True)
+    t.add_argument("--config", default=None, help="YAML with net: and train: sections (configs/train_cpu.yaml)")
+    t.add_argument("--out", required=True, help="run folder: last.pt, log.csv, loss.png (resumes if present)")
+    t.add_argument("--steps", type=int, default=None, help="total steps of this stage")
+    t.add_argument("--max-seconds", type=float, default=None, help="stop (checkpointed) after this long")
+    t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    t.add_argument("--init-from", default=None, help="checkpoint of the previous stage")
+    t.add_argument("--seed", type=int, default=None, help="first training world seed")
+    t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
+    t.add_argument("--no-plot", action="store_true")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
     return p
 
 

@@ -1,0 +1,19 @@
+# Default model and training for 2 CPU cores (about a second or two per step).
+net:
+  fdim: 64
+  hidden: 64
+  cdim: 64
+  corr_levels: 3
+  corr_radius: 3
+  adim: 8
+  unet_base: 16
+  enc_base: 32
+train:
+  width: 160
+  height: 96
+  frames: 7
+  iters: 15
+  edge_radius: 1
+  lr: 2.5e-4
+  steps: 20000
+  checkpoint_every: 25

@@ -1,0 +1,19 @@
+# Larger model for a GPU: DROID-sized encoders and GRU, 4-level radius-3 pyramid, more edges.
+net:
+  fdim: 128
+  hidden: 128
+  cdim: 128
+  corr_levels: 4
+  corr_radius: 3
+  adim: 16
+  unet_base: 32
+  enc_base: 64
+train:
+  width: 320
+  height: 192
+  frames: 7
+  iters: 15
+  edge_radius: 2
+  lr: 2.5e-4
+  steps: 100000
+  checkpoint_every: 500

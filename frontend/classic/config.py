@@ -1,0 +1,99 @@
+"""Configuration of the classic (corner + KLT) frontend.
+
+Pixel-valued defaults are tuned for images about 376x240 (EuRoC at half resolution, our synthetic
+default); scale them with the image width for other sizes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+GEOMETRIC_CHECKS = ("essential", "fundamental", "none")
+
+
+@dataclass
+class ClassicFrontendConfig:
+    """Every tunable of :class:`~frontend.classic.frontend.ClassicFrontend`.
+
+    Detection:
+        max_features: features kept alive per frame (tracks + new detections).
+        min_distance_px: minimum spacing between features (new ones keep this far from existing ones).
+        quality_level: Shi-Tomasi quality relative to the strongest corner of the image.
+        grid_cols, grid_rows: bucketing grid; each cell first gets ``max_features / cells`` features,
+            slack left by empty (textureless) cells is then filled by quality anywhere.
+        border_px: no detection this close to the image border; tracks that leave it are dropped.
+        replenish_ratio: detect new features when the live count drops below ``ratio * max_features``
+            (and on every keyframe, so keyframes start with a full set).
+    KLT (cv2.calcOpticalFlowPyrLK):
+        klt_window_px, klt_max_level, klt_iterations, klt_epsilon, klt_min_eigenvalue.
+        predict_motion: start each track's search at its constant-velocity prediction.
+    Outlier rejection:
+        fb_threshold_px: forward-backward round-trip error above which a track is dropped.
+        geometric_check: ``essential`` (5-point RANSAC on normalised coordinates), ``fundamental``
+            (8-point RANSAC) or ``none``.
+        ransac_threshold_px: epipolar distance threshold, in pixels of the left camera.
+        ransac_confidence: RANSAC success probability.
+        min_geometry_points: below this many tracks the geometric check is skipped (too few to fit).
+    Stereo (rectified pairs):
+        stereo_max_dv_px: |v_right - v_left| above which a match is rejected.
+        min_disparity_px, max_disparity_px: accepted open/closed range of u_left - u_right.
+        stereo_lr_threshold_px: right-to-left round-trip error above which a match is rejected.
+        stereo_match_photometry: give the right image the left one's mean and contrast before matching.
+    Keyframes:
+        keyframe_min_parallax_px: mean displacement of the tracks shared with the last keyframe.
+        keyframe_min_tracked_ratio: fraction of the last keyframe's tracks still alive.
+        keyframe_max_interval_s: longest time between keyframes (keeps IMU preintegration short).
+    Output:
+        stream_id: header stream id when ``process`` is not given a header.
+    """
+
+    max_features: int = 200
+    min_distance_px: int = 12
+    quality_level: float = 0.01
+    grid_cols: int = 8
+    grid_rows: int = 5
+    border_px: int = 8
+    min_eigen_ratio: float = 0.1
+    replenish_ratio: float = 0.9
+
+    klt_window_px: int = 15
+    klt_max_level: int = 3
+    klt_iterations: int = 30
+    klt_epsilon: float = 0.01
+    klt_min_eigenvalue: float = 1e-4
+    predict_motion: bool = True
+
+    fb_threshold_px: float = 0.5
+    geometric_check: str = "essential"
+    ransac_threshold_px: float = 1.0
+    ransac_confidence: float = 0.999
+    min_geometry_points: int = 12
+
+    stereo_max_dv_px: float = 1.0
+    min_disparity_px: float = 0.0
+    max_disparity_px: float = 128.0
+    stereo_lr_threshold_px: float = 1.0
+    stereo_match_photometry: bool = True
+
+    keyframe_min_parallax_px: float = 15.0
+    keyframe_min_tracked_ratio: float = 0.6
+    keyframe_max_interval_s: float = 0.5
+
+    stream_id: str = "classic_frontend"
+
+    def validate(self) -> None:
+        """Raise ValueError for settings that cannot work."""
+        if self.max_features < 1:
+            raise ValueError("max_features must be >= 1")
+        if self.grid_cols < 1 or self.grid_rows < 1:
+            raise ValueError("grid_cols and grid_rows must be >= 1")
+        if self.klt_window_px < 3 or self.klt_window_px % 2 == 0:
+            raise ValueError("klt_window_px must be an odd number >= 3")
+        if self.geometric_check not in GEOMETRIC_CHECKS:
+            raise ValueError(f"geometric_check must be one of {GEOMETRIC_CHECKS}, got {self.geometric_check!r}")
+        if not 0.0 <= self.replenish_ratio <= 1.0:
+            raise ValueError("replenish_ratio must be in [0, 1]")
+        if not 0.0 <= self.keyframe_min_tracked_ratio <= 1.0:
+            raise ValueError("keyframe_min_tracked_ratio must be in [0, 1]")
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise ValueError("max_disparity_px must exceed min_disparity_px")

@@ -1,0 +1,112 @@
+"""Network + DBA mirror iterations on a short clip (training and clip evaluation share this loop).
+
+Gauge: the first ``n_fixed`` poses are held (fixed to ground truth in training). Free poses start at the
+last fixed pose and inverse depths at a constant, as in training (DROID style).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .dba import DbaSettings, dba_step
+from .net.model import ENCODER_STRIDE, DVINet
+from .projective import coords_grid, projective_transform
+
+DISP_INIT = 0.4
+"""Initial inverse depth (1/m): about the middle of indoor depths (1-5 m)."""
+FLOW_CLAMP = 64.0  # grid pixels; flow fed to the GRU is clamped like DROID
+FM_MODES = ("off", "fixed", "schedule", "learned")
+
+
+def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
+    """Full-resolution (fx, fy, cx, cy) -> 1/8-grid intrinsics (pixel-centre convention)."""
+    s = ENCODER_STRIDE
+    return torch.stack([intr_full[0] / s, intr_full[1] / s, (intr_full[2] + 0.5) / s - 0.5,
+                        (intr_full[3] + 0.5) / s - 0.5])
+
+
+def clip_edges(n: int, radius: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both directions of every frame pair at most ``radius`` apart: (E,), (E,)."""
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j and abs(i - j) <= radius]
+    ii, jj = zip(*pairs)
+    return torch.tensor(ii), torch.tensor(jj)
+
+
+def fm_scale_for(mode: str, it: int, iters: int, base: float) -> float:
+    """Global feature-metric weight for iteration ``it``: 0 (off), ``base`` (fixed / learned), or the
+    hand-tuned schedule (off for the first third, then ramping to ``base``: re-projection first)."""
+    if mode not in FM_MODES:
+        raise ValueError(f"fm mode must be one of {FM_MODES}")
+    if mode == "off":
+        return 0.0
+    if mode == "schedule":
+        start = iters // 3
+        return 0.0 if it < start else base * min(1.0, (it - start + 1) / max(iters - start, 1))
+    return base
+
+
+@dataclass
+class IterationState:
+    """What one iteration produced. G (N,4,4) camera-from-world, disps (N,h,w), coords (E,h,w,2) induced
+    by (G, disps), target (E,h,w,2), w_r (E,h,w,2), w_f (E,h,w), w_u (E,)."""
+
+    G: torch.Tensor
+    disps: torch.Tensor
+    coords: torch.Tensor
+    valid: torch.Tensor
+    target: torch.Tensor
+    w_r: torch.Tensor
+    w_f: torch.Tensor
+    w_u: torch.Tensor
+    fm_scale: float
+
+
+def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: torch.Tensor,
+             disps0: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_fixed: int, iters: int,
+             fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
+             settings: DbaSettings | None = None) -> "ClipResult":
+    """Iterate network updates and DBA steps.
+
+    Args:
+        images: (N,1,H,W) grey [0,1]; intr_full: (4,) full-resolution intrinsics.
+        G0: (N,4,4) initial camera-from-world poses; disps0: (N,H/8,W/8) initial inverse depths.
+        ii, jj: (E,) edges; n_fixed: poses held fixed; iters: GRU iterations.
+        fm_mode: feature-metric factor: off | fixed (w^f = 1) | schedule (w^f = 1, ramped) | learned.
+    """
+    settings = settings or DbaSettings()
+    intr = grid_intrinsics(intr_full)
+    enc = model.encode(images, appearance=fm_mode != "off")
+    corr_fn = model.correlation(enc, ii, jj)
+    E = len(ii)
+    h, w = disps0.shape[-2:]
+    coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
+    net, inp = enc.net0[ii], enc.inp[ii]
+    G, disps = G0, disps0
+    out = []
+    for it in range(iters):
+        G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
+        coords1, _ = projective_transform(G, disps, intr, ii, jj)
+        corr = corr_fn(coords1)
+        flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
+        net, delta, w_r, w_f, w_u = model.update(net, inp, corr, flow)
+        target = coords1 + delta.permute(0, 2, 3, 1)
+        weight = w_r.permute(0, 2, 3, 1)
+        scale = fm_scale_for(fm_mode, it, iters, fm_base)
+        fweight = w_f[:, 0] if fm_mode == "learned" else torch.ones_like(w_f[:, 0])
+        s = DbaSettings(settings.lm, settings.ep, settings.eta, scale)
+        for _ in range(dba_steps):
+            G, disps = dba_step(G, disps, intr, ii, jj, n_fixed, target, weight,
+                                enc.app if scale > 0 else None, fweight if scale > 0 else None, s)
+        coords, valid = projective_transform(G, disps, intr, ii, jj)
+        out.append(IterationState(G, disps, coords, valid, target, weight, w_f[:, 0], w_u, scale))
+    return ClipResult(out, enc.app)
+
+
+@dataclass
+class ClipResult:
+    """Per-iteration states and the appearance features (N,adim,H,W) (None when fm_mode is off)."""
+
+    states: list[IterationState]
+    app: torch.Tensor | None

@@ -1,0 +1,57 @@
+"""Network configuration: YAML defaults (``configs/*.yaml``) overridden by keyword / CLI values."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import yaml
+
+
+@dataclass
+class NetConfig:
+    """Sizes of the DVI network.
+
+    Attributes:
+        fdim: correlation feature channels (1/8 resolution).
+        hidden: ConvGRU hidden channels; cdim: context input channels.
+        corr_levels, corr_radius: correlation pyramid (DROID: 4 levels, radius 3).
+        adim: appearance (U-Net) feature channels at full resolution; unet_base: first U-Net width.
+        enc_base: first encoder width.
+    """
+
+    fdim: int = 64
+    hidden: int = 64
+    cdim: int = 64
+    corr_levels: int = 3
+    corr_radius: int = 3
+    adim: int = 8
+    unet_base: int = 16
+    enc_base: int = 32
+
+    @property
+    def corr_channels(self) -> int:
+        return self.corr_levels * (2 * self.corr_radius + 1) ** 2
+
+
+def load_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping (empty file -> {})."""
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping")
+    return data
+
+
+def net_config_from(data: dict | None = None, **overrides) -> NetConfig:
+    """Build a NetConfig from a mapping (e.g. the ``net:`` section of a YAML file) plus overrides."""
+    data = dict(data or {})
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name for f in fields(NetConfig)}
+    unknown = set(data) - known
+    if unknown:
+        raise ValueError(f"unknown network option(s) {sorted(unknown)}; known: {sorted(known)}")
+    return NetConfig(**data)
+
+
+def net_config_dict(cfg: NetConfig) -> dict:
+    return asdict(cfg)

@@ -1,0 +1,84 @@
+"""Training / evaluation clips as tensors: synthetic (default) or any dataset with poses and depth.
+
+Seeds: training clip k of a run uses world seed ``base_seed + k`` (so resuming at step k reproduces the
+data stream exactly); held-out evaluation uses seeds from ``HELD_OUT_SEED_START`` on, never trained on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dvi_common.synth.generator import random_clip
+
+from .. import lie_torch as lie
+from ..clip_solver import DISP_INIT, clip_edges, grid_intrinsics
+from ..net.model import ENCODER_STRIDE
+from ..projective import projective_transform
+
+HELD_OUT_SEED_START = 10_000_000
+TRAIN_SEED_START = 0
+
+
+@dataclass
+class ClipTensors:
+    """A clip ready for :func:`frontend.clip_solver.run_clip`.
+
+    images (N,1,H,W); intr (4,) full-res; G_gt (N,4,4) camera-from-world with G_gt[0] = I;
+    disps_gt (N,h,w) or None; G0, disps0 initial values; ii, jj edges; coords_gt, valid_gt (E,h,w,2 / E,h,w)
+    ground-truth induced correspondences (None without depth).
+    """
+
+    images: torch.Tensor
+    intr: torch.Tensor
+    G_gt: torch.Tensor
+    disps_gt: torch.Tensor | None
+    G0: torch.Tensor
+    disps0: torch.Tensor
+    ii: torch.Tensor
+    jj: torch.Tensor
+    coords_gt: torch.Tensor | None
+    valid_gt: torch.Tensor | None
+
+
+def grid_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
+    """(N,H,W) metres (0 = unknown) -> (N,H/8,W/8) mean inverse depth of valid pixels per cell."""
+    inv = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
+    ok = (depth > 0).to(depth.dtype)
+    s = ENCODER_STRIDE
+    num = F.avg_pool2d(inv[:, None], s)[:, 0]
+    den = F.avg_pool2d(ok[:, None], s)[:, 0]
+    return torch.where(den > 0.5, num / den.clamp_min(1e-6), torch.zeros_like(num))
+
+
+def make_clip_tensors(images: np.ndarray, T_wc: np.ndarray, K: np.ndarray, depths: np.ndarray | None,
+                      n_fixed: int = 2, edge_radius: int = 2, dtype=torch.float32) -> ClipTensors:
+    """Build tensors from numpy clip data: images (N,H,W) [0,1], T_wc (N,4,4), K (3,3), depths (N,H,W)."""
+    n = len(images)
+    img = torch.as_tensor(images, dtype=dtype)[:, None]
+    intr = torch.tensor([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=dtype)
+    T_wc = torch.as_tensor(T_wc, dtype=torch.float64)
+    G_gt = (lie.inv(T_wc) @ T_wc[0]).to(dtype)  # world = first camera
+    ii, jj = clip_edges(n, edge_radius)
+    h, w = images.shape[1] // ENCODER_STRIDE, images.shape[2] // ENCODER_STRIDE
+    G0 = G_gt.clone()
+    G0[n_fixed:] = G_gt[n_fixed - 1]
+    disps0 = torch.full((n, h, w), DISP_INIT, dtype=dtype)
+    disps_gt = coords_gt = valid_gt = None
+    if depths is not None:
+        disps_gt = grid_inverse_depth(torch.as_tensor(depths, dtype=dtype))
+        coords_gt, valid_gt = projective_transform(G_gt, disps_gt, grid_intrinsics(intr), ii, jj)
+        inb = ((coords_gt[..., 0] >= 0) & (coords_gt[..., 0] <= w - 1) & (coords_gt[..., 1] >= 0)
+               & (coords_gt[..., 1] <= h - 1)).to(dtype)
+        valid_gt = valid_gt * inb * (disps_gt[ii] > 0).to(dtype)
+    return ClipTensors(img, intr, G_gt, disps_gt, G0, disps0, ii, jj, coords_gt, valid_gt)
+
+
+def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
+                   n_fixed: int = 2) -> ClipTensors:
+    """A synthetic clip from world ``seed``."""
+    c = random_clip(seed, n_frames=n_frames, width=width, height=height)
+    return make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)

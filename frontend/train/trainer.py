@@ -1,0 +1,201 @@
+"""Three-stage training with exact resume (model, optimiser, scheduler, data position, RNG).
+
+Stage 1: encoders, GRU, flow and w^r heads (feature-metric factor off).
+Stage 2: stage 1 frozen; appearance U-Net and w^f (first without L_metric, then with it: ``metric_after``).
+Stage 3: w^u only, on visual-inertial clips (needs the IMU term of the DBA mirror; not yet implemented).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from ..clip_solver import run_clip
+from ..net.config import NetConfig, load_yaml, net_config_from
+from ..net.model import DVINet
+from .data import TRAIN_SEED_START, synthetic_clip
+from .losses import LossWeights, clip_loss
+
+log = logging.getLogger(__name__)
+
+STAGE_TRAINABLE = {
+    1: ("fnet", "cnet", "update.corr_enc", "update.flow_enc", "update.gru", "update.delta", "update.w_r"),
+    2: ("unet", "update.w_f"),
+    3: ("update.w_u",),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (YAML ``train:`` section, then CLI overrides)."""
+
+    stage: int = 1
+    steps: int = 20000
+    lr: float = 2.5e-4
+    weight_decay: float = 1e-5
+    clip_grad: float = 1.0
+    width: int = 160
+    height: int = 96
+    frames: int = 7
+    iters: int = 15
+    edge_radius: int = 1
+    n_fixed: int = 2
+    base_seed: int = TRAIN_SEED_START
+    checkpoint_every: int = 50
+    threads: int = 0  # 0: torch default
+    metric_after: int = 0  # stage 2: steps before L_metric switches on
+    fm_base: float = 1.0
+    init_from: str = ""  # checkpoint of the previous stage
+    losses: LossWeights = field(default_factory=LossWeights)
+
+
+def train_config_from(data: dict | None = None, **overrides) -> TrainConfig:
+    data = dict(data or {})
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    if "losses" in data and isinstance(data["losses"], dict):
+        data["losses"] = LossWeights(**data["losses"])
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = set(data) - known
+    if unknown:
+        raise ValueError(f"unknown training option(s) {sorted(unknown)}; known: {sorted(known)}")
+    return TrainConfig(**data)
+
+
+def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
+    """Freeze everything but the modules trained in ``stage``; return the trainable parameters."""
+    prefixes = STAGE_TRAINABLE[stage]
+    params = []
+    for name, p in model.named_parameters():
+        on = name.startswith(prefixes)
+        p.requires_grad_(on)
+        if on:
+            params.append(p)
+    return params
+
+
+def save_checkpoint(path: Path, model, opt, sched, step: int, net_cfg: NetConfig, train_cfg: TrainConfig,
+                    extra: dict | None = None) -> None:
+    """Atomically write a resumable checkpoint."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None,
+                "scheduler": sched.state_dict() if sched else None, "step": step,
+                "net_config": asdict(net_cfg), "train_config": asdict(train_cfg),
+                "torch_rng": torch.get_rng_state(), **(extra or {})}, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(path: str | Path, map_location="cpu") -> tuple[DVINet, dict]:
+    """Model (eval mode) and the raw checkpoint dict."""
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    model = DVINet(net_config_from(ck["net_config"]))
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, ck
+
+
+class Trainer:
+    """Runs one stage. Writes ``out/last.pt``, ``out/log.csv`` and ``out/loss.png``."""
+
+    LOG_FIELDS = ("step", "loss", "pose", "flow_epe", "repro", "metric", "trans_err", "rot_err", "seconds")
+
+    def __init__(self, out: str | Path, train_cfg: TrainConfig, net_cfg: NetConfig):
+        self.out = Path(out)
+        self.cfg = train_cfg
+        if train_cfg.threads:
+            torch.set_num_threads(train_cfg.threads)
+        ck_path = self.out / "last.pt"
+        if ck_path.is_file():
+            ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+            net_cfg = net_config_from(ck["net_config"])
+        self.net_cfg = net_cfg
+        self.model = DVINet(net_cfg)
+        if train_cfg.init_from and not ck_path.is_file():
+            prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
+            self.model.load_state_dict(prev["model"])
+        params = set_trainable(self.model, train_cfg.stage)
+        self.opt = torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+        self.sched = torch.optim.lr_scheduler.OneCycleLR(self.opt, train_cfg.lr, total_steps=train_cfg.steps + 100,
+                                                         pct_start=0.01, cycle_momentum=False,
+                                                         anneal_strategy="linear")
+        self.step = 0
+        if ck_path.is_file():
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["optimizer"])
+            self.sched.load_state_dict(ck["scheduler"])
+            self.step = int(ck["step"])
+            torch.set_rng_state(ck["torch_rng"])
+            log.info("resumed %s at step %d", ck_path, self.step)
+
+    def fm_mode(self) -> str:
+        return "off" if self.cfg.stage == 1 else "learned"
+
+    def train_step(self) -> dict:
+        c = self.cfg
+        clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, c.n_fixed)
+        self.model.train()
+        res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, c.n_fixed,
+                          c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base)
+        weights = LossWeights(**asdict(c.losses))
+        if c.stage != 2 or self.step < c.metric_after:
+            weights.metric = 0.0
+        loss, metrics = clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj,
+                                  res.app, weights)
+        self.opt.zero_grad(set_to_none=True)
+        if not torch.isfinite(loss):
+            log.warning("step %d: non-finite loss, skipped", self.step)
+            return {"loss": float("nan"), **metrics}
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
+        self.opt.step()
+        self.sched.step()
+        return {"loss": float(loss.detach()), **metrics}
+
+    def run(self, max_steps: int | None = None, max_seconds: float | None = None, progress: bool = True) -> int:
+        """Train until ``cfg.steps`` (or ``max_steps`` more, or ``max_seconds``); returns the step reached."""
+        c = self.cfg
+        end = c.steps if max_steps is None else min(c.steps, self.step + max_steps)
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps({"net": asdict(self.net_cfg), "train": asdict(c)}, indent=2))
+        log_path = self.out / "log.csv"
+        new = not log_path.is_file()
+        t_start = time.time()
+        with open(log_path, "a", newline="") as fh:
+            wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
+            if new:
+                wr.writeheader()
+            bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress)
+            while self.step < end:
+                t0 = time.time()
+                m = self.train_step()
+                self.step += 1
+                wr.writerow({"step": self.step, "seconds": round(time.time() - t0, 3),
+                             **{k: round(v, 5) for k, v in m.items()}})
+                fh.flush()
+                bar.update(1)
+                bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m['trans_err']:.3f}")
+                if self.step % c.checkpoint_every == 0 or self.step == end:
+                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
+                                    self.net_cfg, c)
+                if max_seconds is not None and time.time() - t_start > max_seconds:
+                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
+                                    self.net_cfg, c)
+                    break
+            bar.close()
+        return self.step
+
+
+def load_config_file(path: str | Path | None) -> tuple[dict, dict]:
+    """(net section, train section) of a YAML config file (or empty dicts)."""
+    if not path:
+        return {}, {}
+    data = load_yaml(path)
+    return data.get("net", {}) or {}, data.get("train", {}) or {}

@@ -1,0 +1,105 @@
+"""DVI network: shapes and ranges, correlation lookup, training step, exact resume, ONNX parity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from frontend.clip_solver import clip_edges, fm_scale_for, run_clip
+from frontend.net.config import NetConfig
+from frontend.net.corr import CorrPyramid
+from frontend.net.model import DVINet
+from frontend.train.data import make_clip_tensors, synthetic_clip
+from frontend.train.losses import clip_loss
+from frontend.train.trainer import TrainConfig, Trainer
+
+TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
+
+
+def test_shapes_and_ranges():
+    torch.manual_seed(0)
+    m = DVINet(TINY)
+    img = torch.rand(3, 1, 64, 96)
+    e = m.encode(img)
+    assert e.fmap.shape == (3, 16, 8, 12) and e.net0.shape == (3, 16, 8, 12) and e.app.shape == (3, 4, 64, 96)
+    ii, jj = clip_edges(3, 1)
+    corr = m.correlation(e, ii, jj)
+    from frontend.projective import coords_grid
+    c = corr(coords_grid(8, 12).expand(len(ii), 8, 12, 2))
+    assert c.shape == (len(ii), TINY.corr_channels, 8, 12)
+    net, delta, w_r, w_f, w_u = m.update(e.net0[ii], e.inp[ii], c, torch.zeros(len(ii), 2, 8, 12))
+    assert delta.shape == (len(ii), 2, 8, 12) and w_f.shape == (len(ii), 1, 8, 12) and w_u.shape == (len(ii),)
+    assert (w_r > 0).all() and (w_r < 1).all() and (w_u > 0).all() and (w_u < 2).all()
+    with pytest.raises(ValueError):
+        m.encode(torch.rand(1, 1, 60, 96))
+
+
+def test_correlation_lookup_is_feature_dot_product():
+    g = torch.Generator().manual_seed(1)
+    f1, f2 = torch.randn(1, 8, 6, 7, generator=g), torch.randn(1, 8, 6, 7, generator=g)
+    pyr = CorrPyramid(f1, f2, levels=1, radius=1)
+    coords = torch.zeros(1, 6, 7, 2)
+    coords[..., 0], coords[..., 1] = 3.0, 2.0  # every source pixel looks up around target (3, 2)
+    out = pyr(coords)  # (1, 9, 6, 7); the centre of the window is channel 4
+    expected = (f1[0, :, 4, 5] * f2[0, :, 2, 3]).sum() / 8**0.5
+    assert torch.allclose(out[0, 4, 4, 5], expected, atol=1e-5)
+    expected_right = (f1[0, :, 4, 5] * f2[0, :, 2, 4]).sum() / 8**0.5  # dx = +1 -> channel 5
+    assert torch.allclose(out[0, 5, 4, 5], expected_right, atol=1e-5)
+
+
+def test_fm_schedule():
+    assert fm_scale_for("off", 5, 15, 1.0) == 0.0
+    assert fm_scale_for("fixed", 0, 15, 1.0) == 1.0
+    s = [fm_scale_for("schedule", k, 15, 1.0) for k in range(15)]
+    assert s[0] == 0.0 and s[-1] == 1.0 and all(a <= b for a, b in zip(s, s[1:]))
+
+
+def test_training_steps_reduce_loss_on_a_fixed_clip():
+    torch.manual_seed(0)
+    m = DVINet(TINY)
+    clip = synthetic_clip(123, 96, 64, n_frames=3, edge_radius=1)
+    opt = torch.optim.Adam(m.parameters(), 3e-3)
+    losses = []
+    for _ in range(15):
+        res = run_clip(m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 2)
+        loss, _ = clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
+
+
+def test_resume_is_exact(tmp_path):
+    cfg = dict(stage=1, steps=3, width=64, height=48, frames=3, iters=2, edge_radius=1, checkpoint_every=1)
+    torch.manual_seed(0)
+    a = Trainer(tmp_path / "a", TrainConfig(**cfg), TINY)
+    a.run(progress=False)
+    torch.manual_seed(0)
+    b = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
+    b.run(max_steps=2, progress=False)
+    b2 = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)  # resumes from last.pt
+    assert b2.step == 2
+    b2.run(progress=False)
+    for (na, pa), (nb, pb) in zip(a.model.state_dict().items(), b2.model.state_dict().items()):
+        assert torch.equal(pa, pb), na
+    assert (tmp_path / "b" / "log.csv").read_text().count("\n") == 4  # header + 3 steps
+
+
+def test_onnx_matches_torch(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from frontend.onnx_runtime import OnnxDVINet, export_onnx
+
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    export_onnx(m, tmp_path, 64, 96)
+    om = OnnxDVINet(tmp_path, TINY)
+    clip = synthetic_clip(7, 96, 64, n_frames=3, edge_radius=1)
+    with torch.no_grad():
+        rt = run_clip(m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 3, fm_mode="learned")
+        ro = run_clip(om, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 3, fm_mode="learned")
+    for a, b in zip(rt.states, ro.states):
+        assert (a.target - b.target).abs().max() < 1e-4
+        assert (a.w_r - b.w_r).abs().max() < 1e-4 and (a.w_f - b.w_f).abs().max() < 1e-4
+        assert (a.w_u - b.w_u).abs().max() < 1e-4
