@@ -89,6 +89,56 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval_clips(args: argparse.Namespace) -> int:
+    import torch
+
+    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, evaluate_clips, synthetic_clips
+    from frontend.net.model import DVINet
+    from frontend.train.trainer import load_model
+
+    s = ClipEvalSettings(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step)
+    if args.weights:
+        model, ck = load_model(args.weights)
+        tc = ck.get("train_config", {})
+        s.width, s.height, s.edge_radius = tc.get("width", s.width), tc.get("height", s.height), tc.get(
+            "edge_radius", s.edge_radius)
+    else:
+        torch.manual_seed(0)
+        model = DVINet().eval()
+    clips = synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
+    res = evaluate_clips(model, clips, s)
+    res["weights"] = args.weights or "untrained"
+    res["dataset"] = args.dataset
+    print(json.dumps(res) if args.json else "\n".join(f"{k:>22}: {v}" for k, v in res.items()))
+    return 0
+
+
+def cmd_confidence(args: argparse.Namespace) -> int:
+    import torch
+
+    from frontend.clip_solver import run_clip
+    from frontend.confidence_plots import confidence_summary, write_confidence_report
+    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, synthetic_clips
+    from frontend.net.model import DVINet
+    from frontend.train.trainer import load_model
+
+    s = ClipEvalSettings(clips=1, iters=args.iters, fm_mode="learned")
+    if args.weights:
+        model, ck = load_model(args.weights)
+        tc = ck.get("train_config", {})
+        s.width, s.height = tc.get("width", s.width), tc.get("height", s.height)
+    else:
+        torch.manual_seed(0)
+        model = DVINet().eval()
+    clip = (synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s))[0]
+    with torch.no_grad():
+        res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, s.n_fixed, s.iters,
+                       fm_mode="learned")
+    out = write_confidence_report(res, clip.images[0, 0].numpy(), args.out)
+    print(json.dumps({"out": str(out), **confidence_summary(res)}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -122,6 +172,24 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-plot", action="store_true")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
+    c = sub.add_parser("eval-clips", help="network + DBA mirror on 7-frame clips with ground truth")
+    c.add_argument("dataset", help="dataset folder, or 'synthetic' for held-out generator seeds")
+    c.add_argument("--weights", default=None, help="checkpoint (.pt); default: an untrained network")
+    c.add_argument("--clips", type=int, default=8)
+    c.add_argument("--iters", type=int, default=15)
+    c.add_argument("--frame-step", type=int, default=2, help="dataset frames between clip frames")
+    c.add_argument("--fm", choices=["off", "fixed", "schedule", "learned"], default="off",
+                   help="feature-metric factor")
+    c.add_argument("--json", action="store_true")
+    c.set_defaults(func=cmd_eval_clips)
+
+    v = sub.add_parser("confidence", help="w^r / w^f maps per iteration and their mean against iteration")
+    v.add_argument("dataset", help="dataset folder, or 'synthetic'")
+    v.add_argument("--weights", default=None)
+    v.add_argument("--iters", type=int, default=15)
+    v.add_argument("--out", required=True, help="folder for maps.png, curve.png, summary.json")
+    v.set_defaults(func=cmd_confidence)
+
     t = sub.add_parser("train", help="train the DVI network (stage 1, 2 or 3), resumable")
     t.add_argument("--stage", type=int, choices=[1, 2, 3], required=True)
     t.add_argument("--config", default=None, help="YAML with net: and train: sections (configs/train_cpu.yaml)")

@@ -1,0 +1,91 @@
+"""Clip evaluation: network + DBA mirror on evenly spaced 7-frame clips with ground-truth poses.
+
+Sources: ``synthetic`` (held-out generator seeds, never trained on) or any dataset folder we read
+(EuRoC ASL, TartanAir, TUM RGB-D, ours). The first two poses are fixed to ground truth (gauge and metric
+scale), the rest initialised as in training; reported errors are for the free frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dvi_common.geometry import interpolate_poses
+
+from .clip_solver import run_clip
+from .net.model import ENCODER_STRIDE
+from .projective import coords_grid
+from .train.data import HELD_OUT_SEED_START, ClipTensors, make_clip_tensors, synthetic_clip
+from .train.losses import flow_epe, free_pose_translation_error
+
+DEFAULT_FRAME_STEP = 2
+
+
+@dataclass
+class ClipEvalSettings:
+    clips: int = 8
+    frames: int = 7
+    iters: int = 15
+    width: int = 160
+    height: int = 96
+    edge_radius: int = 1
+    n_fixed: int = 2
+    frame_step: int = DEFAULT_FRAME_STEP
+    fm_mode: str = "off"
+    fm_base: float = 1.0
+
+
+def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
+    """Evenly spaced clips of a dataset folder, resized to the evaluation resolution (mono, first camera)."""
+    from dvi_common.data.open import open_sequence
+    from dvi_common.errors import DataError
+
+    seq = open_sequence(path, stereo=False, resolution=(s.width, s.height))
+    gt = seq.ground_truth
+    if gt is None:
+        raise DataError("clip evaluation needs ground-truth poses", path)
+    span = (s.frames - 1) * s.frame_step
+    ok = np.nonzero((seq.frame_times >= gt.t[0]) & (seq.frame_times <= gt.t[-1]))[0]
+    if len(ok) <= span:
+        raise DataError(f"only {len(ok)} frames inside the ground-truth time range; a clip needs {span + 1}", path)
+    starts = np.linspace(ok[0], ok[-1] - span, min(s.clips, len(ok) - span)).astype(int)
+    cam = seq.camera
+    out = []
+    for st in starts:
+        idx = st + np.arange(s.frames) * s.frame_step
+        frames = [seq.frame(int(i)) for i in idx]
+        imgs = np.stack([f.images[cam.name] for f in frames]).astype(np.float32) / 255.0
+        T_wb = interpolate_poses(seq.frame_times[idx], gt.t, gt.T)
+        depth = None if any(f.depth is None for f in frames) else np.stack([f.depth for f in frames])
+        out.append(make_clip_tensors(imgs, T_wb @ cam.T_bc, cam.K, depth, s.n_fixed, s.edge_radius))
+    return out
+
+
+def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:
+    """Held-out synthetic clips (seeds from HELD_OUT_SEED_START, never used for training)."""
+    return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.n_fixed) for k in range(s.clips)]
+
+
+def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings) -> dict:
+    """Mean pose / flow errors before and after ``s.iters`` iterations; flow EPE in full-res pixels."""
+    pe0, pe1, fe0, fe1 = [], [], [], []
+    with torch.no_grad():
+        for c in clips:
+            res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.n_fixed, s.iters,
+                           fm_mode=s.fm_mode, fm_base=s.fm_base)
+            last = res.states[-1]
+            pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.n_fixed)))
+            pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.n_fixed)))
+            if c.coords_gt is not None:
+                h, w = c.coords_gt.shape[1:3]
+                zero = coords_grid(h, w).expand_as(c.coords_gt)  # zero flow: every point stays put
+                fe0.append(float(flow_epe(zero, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
+                fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
+    out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode,
+           "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
+           "pose_err_final_median": float(np.median(pe1))}
+    if fe0:
+        out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1))})
+    return out
