@@ -53,6 +53,18 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     return T
 
 
+def so3_left_jacobian(phi: torch.Tensor) -> torch.Tensor:
+    """(...,3,3) left Jacobian of SO(3) at axis-angle ``phi`` (...,3) (the V matrix of se3_exp)."""
+    th2 = (phi * phi).sum(-1, keepdim=True)[..., None]
+    th = torch.sqrt(th2.clamp_min(1e-24))
+    small = th < _SMALL_ANGLE
+    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / th2.clamp_min(1e-24))
+    c = torch.where(small, 1.0 / 6 - th2 / 120, (th - torch.sin(th)) / (th2 * th).clamp_min(1e-24))
+    K = hat(phi)
+    eye = torch.eye(3, dtype=phi.dtype, device=phi.device).expand(K.shape)
+    return eye + b * K + c * (K @ K)
+
+
 def so3_log(R: torch.Tensor) -> torch.Tensor:
     """Axis-angle vectors (...,3) of rotations (...,3,3) (angles below pi)."""
     cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
