@@ -183,3 +183,122 @@ def reprojection_cost(G, disps, intr, ii, jj, target, weight) -> torch.Tensor:
     coords, valid = projective_transform(G, disps, intr, ii, jj)
     r = target - coords
     return (weight * valid[..., None] * r * r).sum()
+
+
+@dataclass
+class ImuTerms:
+    """Visual-inertial inputs of the DBA step (all float64).
+
+    Attributes:
+        deltas: N-1 preintegrated measurements between consecutive frames k -> k+1.
+        T_bc: (4,4) body-from-camera; gravity: (3,) in the clip's world frame.
+        weight: (N-1,) IMU confidence w^u per consecutive pair (scales the information).
+        bias_prior_sigma: (6,) std of a weak prior on every frame's bias ([gyro, accel]) around
+            ``bias_prior_mean`` (6,) (zero: a calibrated IMU); short clips barely separate accelerometer
+            bias from scale and gravity, and the prior settles that direction.
+    """
+
+    deltas: list
+    T_bc: torch.Tensor
+    gravity: torch.Tensor
+    weight: torch.Tensor
+    bias_prior_sigma: torch.Tensor
+    bias_prior_mean: torch.Tensor | None = None
+
+
+def _imu_linearisation(G, vel, bias, imu: ImuTerms, n_fixed: int):
+    """IMU residuals r (15(N-1),), Jacobian J w.r.t. [free pose tangents | all (v, b)] and block information.
+
+    Jacobians come from torch.func.jacrev of the exact residual on detached states (gradients reach w^u
+    through the information scaling, not through the Jacobian).
+    """
+    from .imu_torch import imu_information, imu_residual
+
+    N = G.shape[0]
+    T_cb = lie.inv(imu.T_bc)
+    G0, v0, b0 = G.detach().double(), vel.detach().double(), bias.detach().double()
+
+    def residuals(delta: torch.Tensor) -> torch.Tensor:
+        nf = N - n_fixed
+        xi = torch.cat([torch.zeros(n_fixed, 6, dtype=delta.dtype), delta[: 6 * nf].reshape(nf, 6)])
+        vb = delta[6 * nf:].reshape(N, 9)
+        T_wb = lie.inv(lie.se3_exp(xi) @ G0) @ T_cb
+        v = v0 + vb[:, :3]
+        b = b0 + vb[:, 3:]
+        return torch.cat([imu_residual(d, T_wb[k], v[k], b[k], T_wb[k + 1], v[k + 1], b[k + 1], imu.gravity)
+                          for k, d in enumerate(imu.deltas)])
+
+    dim = 6 * (N - n_fixed) + 9 * N
+    zero = torch.zeros(dim, dtype=torch.float64)
+    with torch.no_grad():
+        r = residuals(zero)
+    J = torch.func.jacrev(residuals)(zero)
+    infos = [imu_information(d) for d in imu.deltas]
+    return r, J, infos
+
+
+def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, target=None, weight=None,
+                feats=None, fweight=None, settings: DbaSettings | None = None):
+    """One damped Gauss-Newton step over poses, velocities (N,3), biases (N,6) and inverse depths.
+
+    Same visual residuals as :func:`dba_step`, plus the preintegrated IMU residual between consecutive
+    frames weighted by ``imu.weight[k] * information_k``. Poses 0..n_fixed-1 are fixed; velocities and
+    biases of every frame are free. Returns (G, disps, vel, bias).
+    """
+    s = settings or DbaSettings()
+    N, h, w = disps.shape
+    P = h * w
+    nf = N - n_fixed
+    dt = G.dtype
+    # --- visual normal equations on the pose block (as dba_step) ---
+    r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
+    WJi, WJj = Wt[..., None] * Ji, Wt[..., None] * Jj
+    H = G.new_zeros(N, N, 6, 6)
+    H = H.index_put((ii, ii), torch.einsum("epki,epkj->eij", WJi, Ji), accumulate=True)
+    Hij = torch.einsum("epki,epkj->eij", WJi, Jj)
+    H = H.index_put((ii, jj), Hij, accumulate=True).index_put((jj, ii), Hij.transpose(-1, -2), accumulate=True)
+    H = H.index_put((jj, jj), torch.einsum("epki,epkj->eij", WJj, Jj), accumulate=True)
+    v = G.new_zeros(N, 6).index_put((ii,), torch.einsum("epki,epk->ei", WJi, r), accumulate=True)
+    v = v.index_put((jj,), torch.einsum("epki,epk->ei", WJj, r), accumulate=True)
+    Eb = G.new_zeros(N, N, 6, P).index_put((ii, ii), torch.einsum("epki,epk->eip", WJi, Jz), accumulate=True)
+    Eb = Eb.index_put((jj, ii), torch.einsum("epki,epk->eip", WJj, Jz), accumulate=True)
+    C = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * Jz).sum(-1), accumulate=True) + s.eta
+    wv = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * r).sum(-1), accumulate=True)
+    dim = 6 * nf + 9 * N
+    Hfull = G.new_zeros(dim, dim)
+    Hfull[: 6 * nf, : 6 * nf] = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
+    vfull = torch.cat([v[n_fixed:].reshape(-1), G.new_zeros(9 * N)])
+    Ef = torch.cat([Eb[n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, N * P), G.new_zeros(9 * N, N * P)])
+    # multiplicative LM damping from the visual pose block only: the IMU information is orders of
+    # magnitude larger, and scaling the damping by it would freeze the weakly observed (scale) direction
+    vis_diag = torch.diagonal(Hfull).clone()
+    # --- IMU terms: minimise r^T (w info) r with r(x) = r0 + J dx  ->  (J^T W J) dx = -J^T W r0 ---
+    r_imu, J_imu, infos = _imu_linearisation(G, vel, bias, imu, n_fixed)
+    J_imu = J_imu.to(dt)
+    r_imu = r_imu.to(dt)
+    Hi, gi = [], []
+    for k, info in enumerate(infos):
+        Jk = J_imu[15 * k: 15 * (k + 1)]
+        Wk = imu.weight[k].to(dt) * info.to(dt)
+        Hi.append(Jk.T @ Wk @ Jk)
+        gi.append(-Jk.T @ (Wk @ r_imu[15 * k: 15 * (k + 1)]))
+    Hfull = Hfull + torch.stack(Hi).sum(0)
+    vfull = vfull + torch.stack(gi).sum(0)
+    # weak bias prior: residual (b - mean) / sigma on every frame
+    prior = (1.0 / imu.bias_prior_sigma.to(dt) ** 2).repeat(N)
+    mean = torch.zeros(6, dtype=dt) if imu.bias_prior_mean is None else imu.bias_prior_mean.to(dt)
+    idx_b = torch.cat([6 * nf + 9 * k + 3 + torch.arange(6) for k in range(N)])
+    Hfull = Hfull + torch.zeros_like(Hfull).index_put((idx_b, idx_b), prior)
+    vfull = vfull - torch.zeros_like(vfull).index_put((idx_b,), prior * (bias - mean).reshape(-1))
+    # --- Schur complement over inverse depth, damped solve, back-substitution ---
+    Cinv = 1.0 / C.reshape(-1)
+    wf = wv.reshape(-1)
+    S = Hfull - (Ef * Cinv) @ Ef.T
+    y = vfull - Ef @ (Cinv * wf)
+    S = S + torch.diag_embed(s.lm * vis_diag + s.ep)
+    dx = _spd_solve(S, y)
+    dz = Cinv * (wf - Ef.T @ dx)
+    G_new = torch.cat([G[:n_fixed], lie.retract(G[n_fixed:], dx[: 6 * nf].reshape(nf, 6))], 0)
+    vb = dx[6 * nf:].reshape(N, 9)
+    disps_new = (disps + dz.reshape(N, h, w)).clamp_min(MIN_DISP)
+    return G_new, disps_new, vel + vb[:, :3], bias + vb[:, 3:]
