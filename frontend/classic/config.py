@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-GEOMETRIC_CHECKS = ("essential", "fundamental", "none")
+GEOMETRIC_CHECKS = ("fundamental", "essential", "none")
 
 
 @dataclass
@@ -18,19 +18,26 @@ class ClassicFrontendConfig:
     Detection:
         max_features: features kept alive per frame (tracks + new detections).
         min_distance_px: minimum spacing between features (new ones keep this far from existing ones).
-        quality_level: Shi-Tomasi quality relative to the strongest corner of the image.
+        quality_level: Shi-Tomasi quality relative to the strongest corner outside the live features'
+            neighbourhoods (OpenCV takes the maximum inside the mask), so replenishing in a frame whose
+            strong corners are already tracked accepts weaker ones than the first detection did.
         grid_cols, grid_rows: bucketing grid; each cell first gets ``max_features / cells`` features,
             slack left by empty (textureless) cells is then filled by quality anywhere.
         border_px: no detection this close to the image border; tracks that leave it are dropped.
+        min_eigen_ratio: reject corners whose structure tensor over the KLT window has
+            lambda_min / lambda_max below this: edge-like points (stripes) slide along the edge, which
+            neither the forward-backward nor the epipolar check can see.
         replenish_ratio: detect new features when the live count drops below ``ratio * max_features``
             (and on every keyframe, so keyframes start with a full set).
     KLT (cv2.calcOpticalFlowPyrLK):
         klt_window_px, klt_max_level, klt_iterations, klt_epsilon, klt_min_eigenvalue.
-        predict_motion: start each track's search at its constant-velocity prediction.
+        predict_motion: start each track's search at its constant-velocity prediction (needed for fast
+            motion over periodic texture, where a search from the old position can lock a period off).
     Outlier rejection:
         fb_threshold_px: forward-backward round-trip error above which a track is dropped.
-        geometric_check: ``essential`` (5-point RANSAC on normalised coordinates), ``fundamental``
-            (8-point RANSAC) or ``none``.
+        geometric_check: ``fundamental`` (8-point RANSAC on normalised coordinates), ``essential``
+            (5-point RANSAC) or ``none``. Fundamental is the default: on our synthetic tests OpenCV
+            5.1's essential RANSAC kept 10-50 % of injected off-epipolar matches that F-RANSAC removed.
         ransac_threshold_px: epipolar distance threshold, in pixels of the left camera.
         ransac_confidence: RANSAC success probability.
         min_geometry_points: below this many tracks the geometric check is skipped (too few to fit).
@@ -64,7 +71,7 @@ class ClassicFrontendConfig:
     predict_motion: bool = True
 
     fb_threshold_px: float = 0.5
-    geometric_check: str = "essential"
+    geometric_check: str = "fundamental"
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.999
     min_geometry_points: int = 12

@@ -58,7 +58,10 @@ class KeyframeSelector:
         if self._kf_ids is None:
             return KeyframeDecision(True, REASON_FIRST, 0.0, 1.0)
         common, i_kf, i_now = np.intersect1d(self._kf_ids, track_ids, assume_unique=True, return_indices=True)
-        ratio = len(common) / len(self._kf_ids) if len(self._kf_ids) else 0.0
+        if len(self._kf_ids):
+            ratio = len(common) / len(self._kf_ids)
+        else:  # a featureless keyframe: the first features to appear deserve a keyframe of their own
+            ratio = 1.0 if len(track_ids) == 0 else 0.0
         parallax = float(np.linalg.norm(uv[i_now] - self._kf_uv[i_kf], axis=1).mean()) if len(common) else 0.0
         reason = ""
         if parallax > cfg.keyframe_min_parallax_px:

@@ -63,7 +63,8 @@ def epipolar_inliers(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, config: 
     """(N,) bool: matches consistent with one rigid camera motion between a and b (RANSAC).
 
     Works on normalised coordinates K^-1 [u v 1] (the images are undistorted), with the pixel threshold
-    divided by the focal length. Returns all True when the check is off or there are too few points to fit
+    divided by the focal length; ``geometric_check`` picks the fundamental (8-point) or essential
+    (5-point) model. Returns all True when the check is off or there are too few points to fit
     a model (``min_geometry_points``) or RANSAC fails: the check only removes what it can prove wrong.
     """
     n = len(uv_a)
@@ -74,11 +75,14 @@ def epipolar_inliers(uv_a: np.ndarray, uv_b: np.ndarray, K: np.ndarray, config: 
     xa = (uv_a.astype(np.float64) - K[:2, 2]) @ Kinv[:2, :2].T
     xb = (uv_b.astype(np.float64) - K[:2, 2]) @ Kinv[:2, :2].T
     thr = cfg.ransac_threshold_px / (0.5 * (K[0, 0] + K[1, 1]))
-    if cfg.geometric_check == "essential":
-        _, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence,
-                                       threshold=thr)
-    else:
-        _, mask = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, thr, cfg.ransac_confidence)
+    try:
+        if cfg.geometric_check == "essential":
+            _, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=cfg.ransac_confidence,
+                                           threshold=thr)
+        else:
+            _, mask = cv2.findFundamentalMat(xa, xb, cv2.FM_RANSAC, thr, cfg.ransac_confidence)
+    except cv2.error:  # degenerate input (e.g. all points coincide); nothing is provably wrong
+        return np.ones(n, bool)
     if mask is None or len(mask) != n:
         return np.ones(n, bool)
     return mask.ravel().astype(bool)
