@@ -40,3 +40,32 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
         fh.write("# timestamp tx ty tz qx qy qz qw\n")
         for t, T in zip(traj.t, traj.T):
             fh.write(format_tum_line(float(t), T))
+
+
+class TumWriter:
+    """Append poses to a TUM file as they are estimated, flushing each line (a crash loses at most the
+    pose being written; every complete line on disk is valid)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "w")
+        self._fh.write("# timestamp tx ty tz qx qy qz qw\n")
+        self._fh.flush()
+        self.count = 0
+
+    def write(self, t: float, T: np.ndarray) -> None:
+        """Append pose ``T`` (4,4) at time ``t``."""
+        self._fh.write(format_tum_line(t, T))
+        self._fh.flush()
+        self.count += 1
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> "TumWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from dvi_common.cli import EXIT_BAD_INPUT
+from dvi_slam.cli import EXIT_BAD_INPUT
 from dvi_common.data.euroc import EurocSequence
 from dvi_common.trajectory_io import write_tum
 
@@ -17,7 +17,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "dvi_common.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "dvi_slam.cli", *args], capture_output=True, text=True,
                           timeout=300)
 
 

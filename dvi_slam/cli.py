@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from .errors import DataError
+from dvi_common.errors import DataError
 
 EXIT_BAD_INPUT = 2
 
@@ -26,8 +26,8 @@ def _resolution(s: str) -> tuple[int, int]:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from .synth.asl_writer import write_asl
-    from .synth.generator import SynthConfig
+    from dvi_common.synth.asl_writer import write_asl
+    from dvi_common.synth.generator import SynthConfig
 
     if args.width <= 0 or args.height <= 0 or args.duration <= 0:
         raise DataError("width, height and duration must be positive")
@@ -39,7 +39,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .data.open import open_sequence
+    from dvi_common.data.open import open_sequence
 
     seq = open_sequence(args.dataset, stereo=not args.mono, resolution=args.resolution)
     info = seq.info()
@@ -52,8 +52,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from .evaluation import evaluate, load_trajectory
-    from .plotting import plot_trajectories
+    from dvi_common.evaluation import evaluate, load_trajectory
+    from dvi_common.plotting import plot_trajectories
 
     est = load_trajectory(args.est)
     gt = load_trajectory(args.gt)
@@ -139,6 +139,34 @@ def cmd_confidence(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from dvi_common.data.open import open_sequence
+
+    from .run import RunFailed, RunOptions, evaluate_run, launch, run_sequential
+
+    opt = RunOptions(system=args.system, sensors=args.sensors, solver=args.solver, window=args.window,
+                     resolution=args.resolution, timeout_s=args.timeout, max_frames=args.max_frames,
+                     realtime=args.realtime)
+    seq = open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=args.resolution)
+    if seq.imu is None:
+        raise DataError("the classic system needs IMU data (imu0)", args.dataset)
+    out = Path(args.out)
+    try:
+        timing = run_sequential(seq, out, opt) if args.sequential else launch(args.dataset, out, opt)
+    except RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    metrics = evaluate_run(seq, out, opt, timing, args.sequential)
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        ate = metrics.get("ate_rmse")
+        print(f"{args.system} {args.sensors} {args.solver}: {metrics['frames']} frames, {metrics['keyframes']} "
+              f"keyframes, ATE {'n/a' if ate is None else f'{ate:.4f} m'}, "
+              f"RTF {metrics['rtf']}; outputs in {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -172,6 +200,21 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-plot", action="store_true")
     e.add_argument("--json", action="store_true", help="one JSON object on stdout")
     e.set_defaults(func=cmd_eval)
+    r = sub.add_parser("run", help="run a SLAM system on a dataset (player, frontend, backend processes)")
+    r.add_argument("dataset")
+    r.add_argument("--system", choices=["classic"], default="classic")
+    r.add_argument("--sensors", choices=["stereo-imu", "mono-imu"], default="stereo-imu")
+    r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
+    r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
+    r.add_argument("--resolution", type=_resolution, default=(376, 240), help="WxH (default 376x240)")
+    r.add_argument("--out", required=True, help="folder for trajectory.tum, metrics.json, plot, logs")
+    r.add_argument("--sequential", action="store_true", help="one process, one thread (deterministic)")
+    r.add_argument("--realtime", type=float, default=0.0, help="playback speed (0: as fast as consumed)")
+    r.add_argument("--max-frames", type=int, default=None)
+    r.add_argument("--timeout", type=float, default=1800.0, help="abort the run after this many seconds")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_run)
+
     c = sub.add_parser("eval-clips", help="network + DBA mirror on 7-frame clips with ground truth")
     c.add_argument("dataset", help="dataset folder, or 'synthetic' for held-out generator seeds")
     c.add_argument("--weights", default=None, help="checkpoint (.pt); default: an untrained network")

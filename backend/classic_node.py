@@ -1,0 +1,77 @@
+"""Classic backend process loop: tracked features + IMU in, trajectory (written incrementally) out."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from dvi_common.data.types import ImuNoise, PinholeCamera
+from dvi_common.pipeline.lifecycle import ERROR, FINISHED, Lifecycle
+from dvi_common.trajectory_io import TumWriter, write_tum
+from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_IMU, TOPIC_STATE
+
+from .classic_vio import ClassicVioBackend
+
+log = logging.getLogger(__name__)
+
+PROCESS = "backend"
+UPSTREAM = "frontend"
+TRAJECTORY_FILE = "trajectory.tum"  # every frame, as estimated online
+KEYFRAMES_FILE = "keyframes.tum"  # final keyframe estimates
+TRAILING_IMU_WAIT_S = 0.5
+
+
+def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuNoise, out_dir: str | Path,
+                        solver: str = "isam2", sensors: str = "stereo-imu", window: int = 10,
+                        idle_timeout_s: float = 60.0) -> dict:
+    """Run until the frontend finished and all its feature packets are handled; returns counts."""
+    out = Path(out_dir)
+    backend = ClassicVioBackend(cameras, imu_noise, solver=solver, window=window, sensors=sensors)
+    features = transport.subscribe(TOPIC_FEATURES)
+    imu = transport.subscribe(TOPIC_IMU)
+    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
+    writer = TumWriter(out / TRAJECTORY_FILE)
+    handled = 0
+    written = set()
+
+    def emit(ests) -> None:
+        for e in ests:
+            if e is not None and e.frame_index not in written:
+                writer.write(e.t, e.T_wb)
+                written.add(e.frame_index)
+
+    def drain_imu(timeout: float = 0.0) -> bool:
+        got = False
+        while (batch := imu.recv(timeout=timeout)) is not None:
+            got = True
+            for t, g, a in zip(batch.t, batch.gyro, batch.accel):
+                emit(backend.add_imu(float(t), g, a))
+        return got
+
+    try:
+        while not life.upstream_done(handled):
+            got_imu = drain_imu()
+            msg = features.recv(timeout=life.poll_s)
+            if msg is not None:
+                life.touch()
+                emit([backend.add_frame(msg)])
+                handled += 1
+                if msg.is_keyframe and backend.initialised:
+                    transport.publish(TOPIC_STATE, backend.estimate())
+            elif not got_imu:
+                life.check_alive()
+        drain_imu(timeout=TRAILING_IMU_WAIT_S)
+        keyframes = backend.keyframe_trajectory()
+        write_tum(out / KEYFRAMES_FILE, keyframes)
+        life.announce(FINISHED, handled, f"keyframes={len(keyframes)}")
+    except Exception as exc:
+        life.announce(ERROR, handled, str(exc))
+        raise
+    finally:
+        writer.close()
+        features.close()
+        imu.close()
+        life.close()
+    log.info("backend: %d frames handled, %d poses written, %d keyframes", handled, writer.count, len(keyframes))
+    return {"frames": handled, "poses_written": writer.count, "keyframes": len(keyframes),
+            "initialised_by": backend.initialised_by}

@@ -1,0 +1,1 @@
+"""Process-level pipeline: player, node loops, and the orchestration of a run."""

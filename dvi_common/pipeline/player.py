@@ -1,0 +1,82 @@
+"""Player: streams a :class:`Sequence` as timestamped camera frames and IMU batches.
+
+Ordering contract (what the frontend and backend rely on): all IMU samples with ``t <= t_frame`` are
+published before the frame at ``t_frame``; after the last frame a ``finished`` status follows.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from ..data.sequence import Sequence
+from ..errors import DataError
+from ..payloads import CameraFramePayload, Header, ImuBatchPayload, StatusPayload
+from ..transport.base import TOPIC_FRAMES as FRAMES
+from ..transport.base import TOPIC_IMU as IMU
+from ..transport.base import TOPIC_STATUS as STATUS
+from .lifecycle import ERROR, FINISHED, status_message
+
+log = logging.getLogger(__name__)
+
+PROCESS = "player"
+
+
+def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None = None,
+         wait_subscribers_s: float = 30.0, expect: dict[str, int] | None = None) -> int:
+    """Publish the sequence; returns the number of frames sent.
+
+    Args:
+        realtime: playback speed (1.0 = recorded rate); 0 sends as fast as the transport accepts
+            (reliable + blocking, so nothing is dropped, the consumers set the pace).
+        max_frames: stop after this many frames.
+        expect: topic -> number of subscribers to wait for before streaming.
+    """
+    expect = expect or {FRAMES: 1}
+    for topic, n in expect.items():
+        if not transport.wait_for_subscribers(topic, n, timeout=wait_subscribers_s):
+            raise TimeoutError(f"player: no subscriber on '{topic}' after {wait_subscribers_s:.0f} s")
+    imu = seq.imu
+    k_imu = 0
+    n = len(seq) if max_frames is None else min(max_frames, len(seq))
+    t_wall0 = time.monotonic()
+    t_seq0 = float(seq.frame_times[0]) if n else 0.0
+    sent = 0
+    try:
+        for i in range(n):
+            t = float(seq.frame_times[i])
+            if imu is not None:
+                k_end = int(np.searchsorted(imu.t, t, side="right"))
+                if k_end > k_imu:
+                    transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])),
+                                                           imu.t[k_imu:k_end], imu.gyro[k_imu:k_end],
+                                                           imu.accel[k_imu:k_end]))
+                    k_imu = k_end
+            try:
+                frame = seq.frame(i)
+            except DataError as exc:  # a corrupt image: report it, keep streaming the rest
+                log.error("player: skipping frame %d: %s", i, exc)
+                continue
+            if realtime > 0:
+                delay = (t - t_seq0) / realtime - (time.monotonic() - t_wall0)
+                if delay > 0:
+                    time.sleep(delay)
+            transport.publish(FRAMES, CameraFramePayload(Header(FRAMES, 0, t), i, frame.images, frame.depth))
+            sent += 1
+        if imu is not None and k_imu < len(imu.t) and n:
+            # trailing IMU up to a little after the last frame lets the backend propagate to it
+            k_end = int(np.searchsorted(imu.t, float(seq.frame_times[n - 1]) + 0.1, side="right"))
+            if k_end > k_imu:
+                transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])),
+                                                       imu.t[k_imu:k_end], imu.gyro[k_imu:k_end],
+                                                       imu.accel[k_imu:k_end]))
+        transport.publish(STATUS, StatusPayload(Header(STATUS, 0, time.time()), PROCESS, FINISHED,
+                                                status_message(sent)))
+    except Exception as exc:
+        transport.publish(STATUS, StatusPayload(Header(STATUS, 0, time.time()), PROCESS, ERROR,
+                                                status_message(sent, str(exc))))
+        raise
+    log.info("player: sent %d frames", sent)
+    return sent

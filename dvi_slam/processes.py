@@ -1,0 +1,144 @@
+"""Entry points of the three processes: ``dvi-player``, ``dvi-frontend``, ``dvi-backend``.
+
+Each opens the dataset itself (for calibration; only the player reads images), connects to its peers
+over zenoh (peer mode, loopback by default, multicast scouting off), runs its loop, and on exit writes
+``<out>/process_<name>.json`` with its peak resident memory, so the orchestrator can report it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import resource
+import sys
+import time
+from pathlib import Path
+
+from dvi_common.errors import DataError
+
+SENSORS = ("stereo-imu", "mono-imu")
+DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
+PROCESS_REPORT = "process_{}.json"
+
+
+def _resolution(s: str) -> tuple[int, int] | None:
+    if s.lower() == "native":
+        return None
+    w, h = (int(v) for v in s.lower().split("x"))
+    return w, h
+
+
+def common_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog)
+    p.add_argument("dataset", help="dataset folder (EuRoC ASL, TartanAir, TUM RGB-D)")
+    p.add_argument("--sensors", choices=SENSORS, default="stereo-imu")
+    p.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION,
+                   help="WxH images are resized to (or 'native')")
+    p.add_argument("--namespace", default="default", help="zenoh key prefix of this run")
+    p.add_argument("--listen", action="append", default=None,
+                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:<port>); repeatable")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint of a peer; repeatable")
+    p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config (TLS, auth, wider endpoints)")
+    p.add_argument("--out", default=None, help="folder for outputs and the process report")
+    p.add_argument("--idle-timeout", type=float, default=60.0, help="s without input before giving up")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _open(args):
+    from dvi_common.data.open import open_sequence
+
+    return open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=args.resolution)
+
+
+def _transport(args, process: str):
+    from dvi_common.transport import ZenohConfig, ZenohTransport
+
+    return ZenohTransport(ZenohConfig(process=process, namespace=args.namespace, listen=args.listen,
+                                      connect=args.connect, config_file=args.zenoh_config))
+
+
+def _report(args, process: str, extra: dict, t0: float) -> None:
+    if not args.out:
+        return
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    (out / PROCESS_REPORT.format(process)).write_text(json.dumps(
+        {"process": process, "peak_rss_mb": round(peak_kb / 1024.0, 1), "wall_s": round(time.time() - t0, 3),
+         **extra}))
+
+
+def _main(process: str, argv, build, run) -> int:
+    p = common_parser(f"dvi-{process}")
+    build(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format=f"%(asctime)s {process} %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    t0 = time.time()
+    try:
+        seq = _open(args)
+        with _transport(args, process) as transport:
+            extra = run(args, seq, transport) or {}
+    except DataError as exc:
+        print(f"{process}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # any failure ends the process with a clear message and a non-zero code
+        logging.getLogger(process).error("%s: %s", type(exc).__name__, exc)
+        return 1
+    _report(args, process, extra, t0)
+    return 0
+
+
+def main_player(argv=None) -> int:
+    def build(p):
+        p.add_argument("--realtime", type=float, default=0.0, help="playback speed, 0 = as fast as consumed")
+        p.add_argument("--max-frames", type=int, default=None)
+
+    def run(args, seq, transport):
+        from dvi_common.pipeline.player import play
+
+        imu_topic_subs = 1 if seq.imu is not None else 0
+        expect = {"frames": 1, **({"imu": imu_topic_subs} if imu_topic_subs else {})}
+        return {"frames": play(seq, transport, realtime=args.realtime, max_frames=args.max_frames, expect=expect)}
+
+    return _main("player", argv, build, run)
+
+
+def main_frontend(argv=None) -> int:
+    def build(p):
+        p.add_argument("--system", choices=["classic"], default="classic")
+
+    def run(args, seq, transport):
+        from frontend.classic_node import run_classic_frontend
+
+        cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
+        return {"frames": run_classic_frontend(transport, cams, idle_timeout_s=args.idle_timeout)}
+
+    return _main("frontend", argv, build, run)
+
+
+def main_backend(argv=None) -> int:
+    def build(p):
+        p.add_argument("--system", choices=["classic"], default="classic")
+        p.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
+        p.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
+
+    def run(args, seq, transport):
+        from backend.classic_node import run_classic_backend
+
+        if seq.imu is None or seq.imu_noise is None:
+            raise DataError("the classic VIO backend needs IMU data and its noise parameters", args.dataset)
+        if not args.out:
+            raise DataError("dvi-backend needs --out for the trajectory")
+        cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
+        return run_classic_backend(transport, cams, seq.imu_noise, args.out, solver=args.solver,
+                                   sensors=args.sensors, window=args.window, idle_timeout_s=args.idle_timeout)
+
+    return _main("backend", argv, build, run)
+
+
+if __name__ == "__main__":
+    role = sys.argv[1]
+    sys.exit({"player": main_player, "frontend": main_frontend, "backend": main_backend}[role](sys.argv[2:]))

@@ -1,0 +1,207 @@
+"""``dvi-slam run``: start player, frontend and backend processes, wait, then evaluate.
+
+Also :func:`run_sequential`: the same modules in one process and one thread (deterministic), with every
+payload round-tripped through the wire codec, for tests and reproducible experiments.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dvi_common.errors import DataError
+from dvi_common.trajectory_io import TumWriter, read_tum, write_tum
+
+from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT
+
+log = logging.getLogger(__name__)
+
+PROCESS_NAMES = ("player", "frontend", "backend")
+POLL_S = 0.2
+SHUTDOWN_GRACE_S = 10.0
+TRAJECTORY_FILE = "trajectory.tum"
+KEYFRAMES_FILE = "keyframes.tum"
+METRICS_FILE = "metrics.json"
+PLOT_FILE = "trajectory.png"
+
+
+class RunFailed(RuntimeError):
+    """A process of the run failed; the message names it and quotes its last log lines."""
+
+
+@dataclass
+class RunOptions:
+    system: str = "classic"
+    sensors: str = "stereo-imu"
+    solver: str = "isam2"
+    window: int = 10
+    resolution: tuple[int, int] | None = DEFAULT_RESOLUTION
+    timeout_s: float = 1800.0
+    idle_timeout_s: float = 60.0
+    realtime: float = 0.0
+    max_frames: int | None = None
+
+
+def _free_ports(n: int) -> list[int]:
+    from dvi_common.transport import free_port
+
+    ports: list[int] = []
+    while len(ports) < n:
+        p = free_port()
+        if p not in ports:
+            ports.append(p)
+    return ports
+
+
+def _tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
+    """Start the three processes on loopback and wait for the backend to finish; returns wall time info."""
+    out.mkdir(parents=True, exist_ok=True)
+    ns = f"run-{uuid.uuid4().hex[:8]}"
+    ports = dict(zip(PROCESS_NAMES, _free_ports(3)))
+    ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
+    res = "native" if opt.resolution is None else f"{opt.resolution[0]}x{opt.resolution[1]}"
+    base = [dataset, "--sensors", opt.sensors, "--resolution", res, "--namespace", ns, "--out", str(out),
+            "--idle-timeout", str(opt.idle_timeout_s)]
+    argv = {
+        "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
+                           "--system", opt.system],
+        "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system],
+        "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
+                          "--realtime", str(opt.realtime)]
+        + ([] if opt.max_frames is None else ["--max-frames", str(opt.max_frames)]),
+    }
+    procs: dict[str, subprocess.Popen] = {}
+    logs = {}
+    t0 = time.time()
+    try:
+        for name in ("backend", "frontend", "player"):  # consumers first: the player waits for them
+            logs[name] = out / f"{name}.log"
+            fh = open(logs[name], "w")
+            procs[name] = subprocess.Popen([sys.executable, "-m", "dvi_slam.processes", name, *argv[name]],
+                                           stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                           start_new_session=True)
+            fh.close()
+        while True:
+            time.sleep(POLL_S)
+            codes = {n: p.poll() for n, p in procs.items()}
+            failed = [n for n, c in codes.items() if c not in (None, 0)]
+            if failed:
+                n = failed[0]
+                raise RunFailed(f"{n} exited with code {codes[n]}:\n{_tail(logs[n])}")
+            if codes["backend"] == 0:
+                break
+            if time.time() - t0 > opt.timeout_s:
+                raise RunFailed(f"run did not finish within {opt.timeout_s:.0f} s")
+        deadline = time.time() + SHUTDOWN_GRACE_S
+        for n, p in procs.items():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                log.warning("%s did not exit after the backend finished; terminating it", n)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(timeout=3)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+    return {"wall_s": time.time() - t0}
+
+
+def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
+    """Player -> frontend -> backend in one thread, payloads through encode/decode; same outputs as launch."""
+    from backend.classic_vio import ClassicVioBackend
+    from dvi_common.data.types import Frame
+    from dvi_common.payloads import Header
+    from dvi_common.transport import codec
+    from frontend.classic import ClassicFrontend
+
+    out.mkdir(parents=True, exist_ok=True)
+    cams = seq.cameras[:2] if opt.sensors == "stereo-imu" else seq.cameras[:1]
+    fe = ClassicFrontend(cams)
+    be = ClassicVioBackend(cams, seq.imu_noise, solver=opt.solver, window=opt.window, sensors=opt.sensors)
+    t0 = time.time()
+    k_imu = 0
+    n = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
+    written = set()
+    with TumWriter(out / TRAJECTORY_FILE) as writer:
+        def emit(ests):
+            for e in ests:
+                if e is not None and e.frame_index not in written:
+                    writer.write(e.t, e.T_wb)
+                    written.add(e.frame_index)
+
+        for i in range(n):
+            t = float(seq.frame_times[i])
+            k_end = int(np.searchsorted(seq.imu.t, t, side="right"))
+            for k in range(k_imu, k_end):
+                emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
+            k_imu = k_end
+            try:
+                f = seq.frame(i)
+            except DataError as exc:
+                log.error("skipping frame %d: %s", i, exc)
+                continue
+            payload = fe.process(Frame(i, t, f.images, f.depth), Header("features", i, t))
+            payload = codec.decode(type(payload), codec.encode(payload))
+            emit([be.add_frame(payload)])
+        k_end = int(np.searchsorted(seq.imu.t, float(seq.frame_times[n - 1]) + 0.1, side="right"))
+        for k in range(k_imu, k_end):
+            emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
+    write_tum(out / KEYFRAMES_FILE, be.keyframe_trajectory())
+    return {"wall_s": time.time() - t0}
+
+
+def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool) -> dict:
+    """Write metrics.json and the trajectory plot for a finished run."""
+    from dvi_common.evaluation import evaluate
+    from dvi_common.plotting import plot_trajectories
+
+    traj = read_tum(out / TRAJECTORY_FILE)
+    kfs = read_tum(out / KEYFRAMES_FILE) if (out / KEYFRAMES_FILE).is_file() else None
+    duration = seq.duration()
+    metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
+               "mode": "sequential" if sequential else "processes", "frames": len(traj),
+               "keyframes": 0 if kfs is None else len(kfs), "wall_s": round(timing["wall_s"], 3),
+               "sequence_duration_s": round(duration, 3),
+               "rtf": round(timing["wall_s"] / duration, 4) if duration > 0 else None}
+    rss = {}
+    for name in PROCESS_NAMES:
+        f = out / PROCESS_REPORT.format(name)
+        if f.is_file():
+            rss[name] = json.loads(f.read_text())["peak_rss_mb"]
+    if sequential:
+        import resource
+
+        rss["sequential"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+    metrics["peak_rss_mb"] = rss
+    gt = seq.ground_truth
+    if gt is not None and len(traj) >= 3:
+        r_se3 = evaluate(traj, gt, align="se3")
+        r_sim3 = evaluate(traj, gt, align="sim3")
+        metrics.update({"ate_rmse": r_se3.ate_rmse, "ate_scale_rmse": r_sim3.ate_rmse, "sim3_scale": r_sim3.scale,
+                        "rpe_trans_rmse": r_se3.rpe_trans_rmse, "n_matched": r_se3.n_matched,
+                        "gt_length_m": round(gt.length(), 3), "est_length_m": round(traj.length(), 3)})
+        if kfs is not None and len(kfs) >= 3:
+            metrics["keyframe_ate_rmse"] = evaluate(kfs, gt, align="se3").ate_rmse
+        plot_trajectories(r_se3, out / PLOT_FILE, title=f"{opt.system} {opt.sensors} {opt.solver} on {seq.name}")
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics

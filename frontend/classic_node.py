@@ -1,0 +1,52 @@
+"""Classic frontend process loop: frames in, tracked features out."""
+
+from __future__ import annotations
+
+import logging
+
+from dvi_common.data.types import Frame, PinholeCamera
+from dvi_common.payloads import Header
+from dvi_common.pipeline.lifecycle import ERROR, FINISHED, Lifecycle
+from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_FRAMES
+
+from .classic import ClassicFrontend, ClassicFrontendConfig
+
+log = logging.getLogger(__name__)
+
+PROCESS = "frontend"
+UPSTREAM = "player"
+
+
+def run_classic_frontend(transport, cameras: list[PinholeCamera], config: ClassicFrontendConfig | None = None,
+                         idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0) -> int:
+    """Process frames until the player has finished and every frame it sent is handled.
+
+    Returns the number of frames processed. Raises RuntimeError if the player dies first or nothing
+    arrives for ``idle_timeout_s``.
+    """
+    frontend = ClassicFrontend(cameras, config)
+    frames = transport.subscribe(TOPIC_FRAMES)
+    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
+    if not transport.wait_for_subscribers(TOPIC_FEATURES, 1, timeout=wait_subscribers_s):
+        raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FEATURES}' after {wait_subscribers_s:.0f} s")
+    done = 0
+    try:
+        while not life.upstream_done(done):
+            msg = frames.recv(timeout=life.poll_s)
+            if msg is None:
+                life.check_alive()
+                continue
+            life.touch()
+            frame = Frame(msg.frame_index, msg.header.stamp, msg.images, msg.depth)
+            payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
+            transport.publish(TOPIC_FEATURES, payload)
+            done += 1
+        life.announce(FINISHED, done)
+    except Exception as exc:
+        life.announce(ERROR, done, str(exc))
+        raise
+    finally:
+        frames.close()
+        life.close()
+    log.info("frontend: processed %d frames", done)
+    return done
