@@ -18,6 +18,7 @@ DISP_INIT = 0.4
 """Initial inverse depth (1/m): about the middle of indoor depths (1-5 m)."""
 FLOW_CLAMP = 64.0  # grid pixels; flow fed to the GRU is clamped like DROID
 FM_MODES = ("off", "fixed", "schedule", "learned")
+IMU_MODES = ("off", "fixed", "learned")
 
 
 def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
@@ -66,7 +67,8 @@ class IterationState:
 def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: torch.Tensor,
              disps0: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_fixed: int, iters: int,
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
-             settings: DbaSettings | None = None) -> "ClipResult":
+             settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
+             vel0: torch.Tensor | None = None) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -74,7 +76,20 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         G0: (N,4,4) initial camera-from-world poses; disps0: (N,H/8,W/8) initial inverse depths.
         ii, jj: (E,) edges; n_fixed: poses held fixed; iters: GRU iterations.
         fm_mode: feature-metric factor: off | fixed (w^f = 1) | schedule (w^f = 1, ramped) | learned.
+        imu: :class:`frontend.dba.ImuTerms` between consecutive frames; imu_mode: off | fixed (w^u = 1) |
+            learned (w^u of the edge k -> k+1); vel0: (N,3) initial velocities (clip frame).
     """
+    if imu_mode not in IMU_MODES:
+        raise ValueError(f"imu mode must be one of {IMU_MODES}")
+    use_imu = imu is not None and imu_mode != "off"
+    if use_imu:
+        from dataclasses import replace
+
+        from .dba import vi_dba_step
+
+        vel = vel0.to(G0.dtype) if vel0 is not None else G0.new_zeros(G0.shape[0], 3)
+        bias = G0.new_zeros(G0.shape[0], 6)
+        pair_edge = [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(G0.shape[0] - 1)]
     settings = settings or DbaSettings()
     intr = grid_intrinsics(intr_full)
     enc = model.encode(images, appearance=fm_mode != "off")
@@ -96,9 +111,21 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         scale = fm_scale_for(fm_mode, it, iters, fm_base)
         fweight = w_f[:, 0] if fm_mode == "learned" else torch.ones_like(w_f[:, 0])
         s = DbaSettings(settings.lm, settings.ep, settings.eta, scale)
-        for _ in range(dba_steps):
-            G, disps = dba_step(G, disps, intr, ii, jj, n_fixed, target, weight,
-                                enc.app if scale > 0 else None, fweight if scale > 0 else None, s)
+        if use_imu:
+            w_pair = w_u[pair_edge] if imu_mode == "learned" else torch.ones(len(pair_edge), dtype=w_u.dtype)
+            terms = replace(imu, weight=w_pair.double())
+            Gd, dd = G.double(), disps.double()
+            vel, bias = vel.detach().double(), bias.detach().double()
+            for _ in range(dba_steps):
+                Gd, dd, vel, bias = vi_dba_step(Gd, dd, vel, bias, intr.double(), ii, jj, n_fixed, terms,
+                                                target.double(), weight.double(),
+                                                enc.app.double() if scale > 0 else None,
+                                                fweight.double() if scale > 0 else None, s)
+            G, disps = Gd.to(G.dtype), dd.to(disps.dtype)
+        else:
+            for _ in range(dba_steps):
+                G, disps = dba_step(G, disps, intr, ii, jj, n_fixed, target, weight,
+                                    enc.app if scale > 0 else None, fweight if scale > 0 else None, s)
         coords, valid = projective_transform(G, disps, intr, ii, jj)
         out.append(IterationState(G, disps, coords, valid, target, weight, w_f[:, 0], w_u, scale))
     return ClipResult(out, enc.app)

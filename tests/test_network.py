@@ -103,3 +103,14 @@ def test_onnx_matches_torch(tmp_path):
         assert (a.target - b.target).abs().max() < 1e-4
         assert (a.w_r - b.w_r).abs().max() < 1e-4 and (a.w_f - b.w_f).abs().max() < 1e-4
         assert (a.w_u - b.w_u).abs().max() < 1e-4
+
+
+def test_stage3_step_trains_only_imu_confidence(tmp_path):
+    torch.manual_seed(0)
+    cfg = TrainConfig(stage=3, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2)
+    tr = Trainer(tmp_path / "s3", cfg, TINY)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    m = tr.train_step()
+    assert np.isfinite(m["loss"])
+    changed = {k for k, v in tr.model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("update.w_u") for k in changed), changed

@@ -20,6 +20,8 @@ from ..net.model import ENCODER_STRIDE
 from ..projective import projective_transform
 
 HELD_OUT_SEED_START = 10_000_000
+BIAS_PRIOR_GYRO = 0.01  # rad/s: prior std of the biases in visual-inertial clips (calibrated IMU)
+BIAS_PRIOR_ACCEL = 0.1  # m/s^2
 TRAIN_SEED_START = 0
 
 
@@ -42,6 +44,9 @@ class ClipTensors:
     jj: torch.Tensor
     coords_gt: torch.Tensor | None
     valid_gt: torch.Tensor | None
+    imu: "ImuTerms | None" = None
+    vel_gt: torch.Tensor | None = None
+    vel0: torch.Tensor | None = None
 
 
 def grid_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
@@ -77,8 +82,38 @@ def make_clip_tensors(images: np.ndarray, T_wc: np.ndarray, K: np.ndarray, depth
     return ClipTensors(img, intr, G_gt, disps_gt, G0, disps0, ii, jj, coords_gt, valid_gt)
 
 
+def add_imu_terms(ct: ClipTensors, times: np.ndarray, T_wc0: np.ndarray, T_bc: np.ndarray, imu,
+                  noise, velocities_w: np.ndarray | None, gravity_w: np.ndarray) -> ClipTensors:
+    """Attach preintegrated IMU between consecutive frames, expressed in the clip frame (= first camera).
+
+    ``velocities_w`` (N,3) world-frame GT velocities (stage 3 uses the first one to initialise, as
+    "ground-truth first pose and motion"); ``gravity_w`` (3,) gravity in the dataset world frame.
+    """
+    from ..dba import ImuTerms
+    from ..imu_torch import preintegrate
+
+    R_c0w = T_wc0[:3, :3].T  # clip frame from world
+    deltas = [preintegrate(imu.t, imu.gyro, imu.accel, float(times[k]), float(times[k + 1]), np.zeros(6),
+                           noise.gyro_noise_density, noise.accel_noise_density, noise.gyro_random_walk,
+                           noise.accel_random_walk) for k in range(len(times) - 1)]
+    f64 = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
+    ct.imu = ImuTerms(deltas, f64(T_bc), f64(R_c0w @ gravity_w), torch.ones(len(deltas)),
+                      f64([BIAS_PRIOR_GYRO] * 3 + [BIAS_PRIOR_ACCEL] * 3))
+    if velocities_w is not None:
+        v = f64(velocities_w @ R_c0w.T)
+        ct.vel_gt = v
+        ct.vel0 = v[:1].expand_as(v).clone()
+    return ct
+
+
 def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
-                   n_fixed: int = 2) -> ClipTensors:
-    """A synthetic clip from world ``seed``."""
+                   n_fixed: int = 2, with_imu: bool = False) -> ClipTensors:
+    """A synthetic clip from world ``seed`` (with IMU terms for visual-inertial stages if asked)."""
     c = random_clip(seed, n_frames=n_frames, width=width, height=height)
-    return make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
+    ct = make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
+    if with_imu:
+        from dvi_common.data.types import EUROC_IMU_NOISE
+        from dvi_common.synth.imu import GRAVITY_W
+
+        add_imu_terms(ct, c.times, c.T_wc[0], c.T_bc, c.imu, EUROC_IMU_NOISE, c.velocities, GRAVITY_W)
+    return ct

@@ -2,7 +2,8 @@
 
 Stage 1: encoders, GRU, flow and w^r heads (feature-metric factor off).
 Stage 2: stage 1 frozen; appearance U-Net and w^f (first without L_metric, then with it: ``metric_after``).
-Stage 3: w^u only, on visual-inertial clips (needs the IMU term of the DBA mirror; not yet implemented).
+Stage 3: w^u only, on visual-inertial clips (first pose fixed to ground truth, velocities initialised from
+the ground-truth first velocity, IMU factor weighted by the learned w^u).
 """
 
 from __future__ import annotations
@@ -140,10 +141,14 @@ class Trainer:
 
     def train_step(self) -> dict:
         c = self.cfg
-        clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, c.n_fixed)
+        vi = c.stage == 3
+        n_fixed = 1 if vi else c.n_fixed
+        clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, n_fixed,
+                              with_imu=vi)
         self.model.train()
-        res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, c.n_fixed,
-                          c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base)
+        res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
+                       c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
+                       imu_mode="learned" if vi else "off", vel0=clip.vel0)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
