@@ -96,7 +96,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
-    s = ClipEvalSettings(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step)
+    s = ClipEvalSettings(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step,
+                         imu_mode=args.imu)
     if args.weights:
         model, ck = load_model(args.weights)
         tc = ck.get("train_config", {})
@@ -223,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--frame-step", type=int, default=2, help="dataset frames between clip frames")
     c.add_argument("--fm", choices=["off", "fixed", "schedule", "learned"], default="off",
                    help="feature-metric factor")
+    c.add_argument("--imu", choices=["off", "fixed", "learned"], default="off",
+                   help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_eval_clips)
 

@@ -12,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dvi_common.geometry import interpolate_poses
+from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 
 from .clip_solver import run_clip
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
-from .train.data import HELD_OUT_SEED_START, ClipTensors, make_clip_tensors, synthetic_clip
+from .train.data import HELD_OUT_SEED_START, ClipTensors, add_imu_terms, make_clip_tensors, synthetic_clip
 from .train.losses import flow_epe, free_pose_translation_error
 
 DEFAULT_FRAME_STEP = 2
@@ -35,6 +35,16 @@ class ClipEvalSettings:
     frame_step: int = DEFAULT_FRAME_STEP
     fm_mode: str = "off"
     fm_base: float = 1.0
+    imu_mode: str = "off"
+
+    @property
+    def with_imu(self) -> bool:
+        return self.imu_mode != "off"
+
+    @property
+    def fixed_poses(self) -> int:
+        """Visual-only clips fix two poses (gauge + scale); visual-inertial ones one (IMU gives scale)."""
+        return 1 if self.with_imu else self.n_fixed
 
 
 def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
@@ -59,13 +69,29 @@ def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
         imgs = np.stack([f.images[cam.name] for f in frames]).astype(np.float32) / 255.0
         T_wb = interpolate_poses(seq.frame_times[idx], gt.t, gt.T)
         depth = None if any(f.depth is None for f in frames) else np.stack([f.depth for f in frames])
-        out.append(make_clip_tensors(imgs, T_wb @ cam.T_bc, cam.K, depth, s.n_fixed, s.edge_radius))
+        T_wc = T_wb @ cam.T_bc
+        ct = make_clip_tensors(imgs, T_wc, cam.K, depth, s.fixed_poses, s.edge_radius)
+        if s.with_imu:
+            if seq.imu is None or seq.imu_noise is None:
+                raise DataError("visual-inertial clip evaluation needs IMU data and noise parameters", path)
+            vel = None
+            if gt.velocity is not None:
+                vel = np.stack([np.interp(seq.frame_times[idx], gt.t, gt.velocity[:, a]) for a in range(3)], -1)
+            else:  # finite differences of the ground-truth positions
+                dt = 0.01
+                p1 = interpolate_poses(np.clip(seq.frame_times[idx] + dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
+                p0 = interpolate_poses(np.clip(seq.frame_times[idx] - dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
+                vel = (p1 - p0) / (2 * dt)
+            add_imu_terms(ct, seq.frame_times[idx], T_wc[0], cam.T_bc, seq.imu, seq.imu_noise, vel,
+                          np.array([0.0, 0.0, -GRAVITY_MAGNITUDE]))
+        out.append(ct)
     return out
 
 
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:
     """Held-out synthetic clips (seeds from HELD_OUT_SEED_START, never used for training)."""
-    return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.n_fixed) for k in range(s.clips)]
+    return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.fixed_poses, s.with_imu)
+            for k in range(s.clips)]
 
 
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings) -> dict:
@@ -73,17 +99,17 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings) -> dict
     pe0, pe1, fe0, fe1 = [], [], [], []
     with torch.no_grad():
         for c in clips:
-            res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.n_fixed, s.iters,
-                           fm_mode=s.fm_mode, fm_base=s.fm_base)
+            res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.fixed_poses, s.iters,
+                           fm_mode=s.fm_mode, fm_base=s.fm_base, imu=c.imu, imu_mode=s.imu_mode, vel0=c.vel0)
             last = res.states[-1]
-            pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.n_fixed)))
-            pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.n_fixed)))
+            pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)))
+            pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.fixed_poses)))
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w).expand_as(c.coords_gt)  # zero flow: every point stays put
                 fe0.append(float(flow_epe(zero, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
                 fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
-    out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode,
+    out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "imu_mode": s.imu_mode,
            "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
            "pose_err_final_median": float(np.median(pe1))}
     if fe0:

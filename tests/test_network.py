@@ -114,3 +114,15 @@ def test_stage3_step_trains_only_imu_confidence(tmp_path):
     assert np.isfinite(m["loss"])
     changed = {k for k, v in tr.model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith("update.w_u") for k in changed), changed
+
+
+def test_eval_clips_reports_errors_for_each_mode():
+    from frontend.evaluate_clips import ClipEvalSettings, evaluate_clips, synthetic_clips
+
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    for fm, imu in (("off", "off"), ("learned", "fixed")):
+        s = ClipEvalSettings(clips=1, frames=3, iters=2, width=64, height=48, fm_mode=fm, imu_mode=imu)
+        out = evaluate_clips(m, synthetic_clips(s), s)
+        assert out["clips"] == 1 and out["pose_err_init"] > 0 and np.isfinite(out["pose_err_final"])
+        assert out["flow_epe_init"] > 0 and np.isfinite(out["flow_epe_final"])
