@@ -32,13 +32,7 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     writer = TumWriter(out / TRAJECTORY_FILE)
     handled = 0
-    written = set()
-
-    def emit(ests) -> None:
-        for e in ests:
-            if e is not None and e.frame_index not in written:
-                writer.write(e.t, e.T_wb)
-                written.add(e.frame_index)
+    emit = writer.write_estimates
 
     def drain_imu(timeout: float = 0.0) -> bool:
         got = False

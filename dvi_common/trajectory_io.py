@@ -53,12 +53,21 @@ class TumWriter:
         self._fh.write("# timestamp tx ty tz qx qy qz qw\n")
         self._fh.flush()
         self.count = 0
+        self._frames: set[int] = set()
 
     def write(self, t: float, T: np.ndarray) -> None:
         """Append pose ``T`` (4,4) at time ``t``."""
         self._fh.write(format_tum_line(t, T))
         self._fh.flush()
         self.count += 1
+
+    def write_estimates(self, estimates) -> None:
+        """Append online estimates (objects with ``frame_index``, ``t``, ``T_wb``; None skipped), each frame
+        once: the first estimate of a frame is the online one, later re-estimates are not written."""
+        for e in estimates:
+            if e is not None and e.frame_index not in self._frames:
+                self.write(e.t, e.T_wb)
+                self._frames.add(e.frame_index)
 
     def close(self) -> None:
         if not self._fh.closed:

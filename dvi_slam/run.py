@@ -141,14 +141,8 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     t0 = time.time()
     k_imu = 0
     n = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
-    written = set()
     with TumWriter(out / TRAJECTORY_FILE) as writer:
-        def emit(ests):
-            for e in ests:
-                if e is not None and e.frame_index not in written:
-                    writer.write(e.t, e.T_wb)
-                    written.add(e.frame_index)
-
+        emit = writer.write_estimates
         for i in range(n):
             t = float(seq.frame_times[i])
             k_end = int(np.searchsorted(seq.imu.t, t, side="right"))

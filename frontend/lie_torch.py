@@ -38,17 +38,9 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     """4x4 transforms (...,4,4) from tangents (...,6) = [rho (translation part), phi (rotation)]."""
     rho, phi = xi[..., :3], xi[..., 3:]
-    th2 = (phi * phi).sum(-1, keepdim=True)[..., None]
-    th = torch.sqrt(th2.clamp_min(1e-24))
-    small = th < _SMALL_ANGLE
-    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / th2.clamp_min(1e-24))
-    c = torch.where(small, 1.0 / 6 - th2 / 120, (th - torch.sin(th)) / (th2 * th).clamp_min(1e-24))
-    K = hat(phi)
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(K.shape)
-    V = eye + b * K + c * (K @ K)
     T = torch.zeros(xi.shape[:-1] + (4, 4), dtype=xi.dtype, device=xi.device)
     T[..., :3, :3] = so3_exp(phi)
-    T[..., :3, 3] = (V @ rho[..., None])[..., 0]
+    T[..., :3, 3] = (so3_left_jacobian(phi) @ rho[..., None])[..., 0]
     T[..., 3, 3] = 1.0
     return T
 
