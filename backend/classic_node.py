@@ -44,7 +44,8 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
 
     try:
         while not life.upstream_done(handled):
-            got_imu = drain_imu()
+            if drain_imu():
+                life.touch()
             msg = features.recv(timeout=life.poll_s)
             if msg is not None:
                 life.touch()
@@ -52,7 +53,7 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
                 handled += 1
                 if msg.is_keyframe and backend.initialised:
                     transport.publish(TOPIC_STATE, backend.estimate())
-            elif not got_imu:
+            else:
                 life.check_alive()
         drain_imu(timeout=TRAILING_IMU_WAIT_S)
         keyframes = backend.keyframe_trajectory()
