@@ -193,7 +193,8 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         r_sim3 = evaluate(traj, gt, align="sim3")
         metrics.update({"ate_rmse": r_se3.ate_rmse, "ate_scale_rmse": r_sim3.ate_rmse, "sim3_scale": r_sim3.scale,
                         "rpe_trans_rmse": r_se3.rpe_trans_rmse, "n_matched": r_se3.n_matched,
-                        "gt_length_m": round(gt.length(), 3), "est_length_m": round(traj.length(), 3)})
+                        "gt_length_m": round(r_se3.gt_matched.length(), 3),
+                        "est_length_m": round(traj.length(), 3)})
         if kfs is not None and len(kfs) >= 3:
             metrics["keyframe_ate_rmse"] = evaluate(kfs, gt, align="se3").ate_rmse
         plot_trajectories(r_se3, out / PLOT_FILE, title=f"{opt.system} {opt.sensors} {opt.solver} on {seq.name}")

@@ -1,0 +1,70 @@
+"""Benchmark the classic VIO: synthetic 30 s sequences (slow, fast) x (stereo-imu, mono-imu) x (isam2, lm),
+plus the real EuRoC excerpt when ../shared/data is present. Writes one JSON (default logs/classic_vio.json)
+with every run's metrics.json, and prints a Markdown table.
+
+Usage: python launch_scripts/bench_classic.py [--out logs/classic_vio.json] [--duration 30] [--seed 0]
+       [--work DIR] [--sequential]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
+
+
+def _run(dataset: Path, out: Path, sensors: str, solver: str, sequential: bool) -> dict:
+    cmd = [sys.executable, "-m", "dvi_slam.cli", "run", str(dataset), "--system", "classic", "--sensors", sensors,
+           "--solver", solver, "--out", str(out), "--json"] + (["--sequential"] if sequential else [])
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0:
+        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"}
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="logs/classic_vio.json")
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", default="out/bench_classic")
+    ap.add_argument("--sequential", action="store_true", help="one-process mode instead of three processes")
+    args = ap.parse_args()
+    work = Path(args.work)
+    rows = []
+    for motion in ("slow", "fast"):
+        ds = work / f"synth_{motion}_s{args.seed}"
+        if not (ds / "mav0").is_dir():
+            subprocess.run([sys.executable, "-m", "dvi_slam.cli", "synth", str(ds), "--stereo", "--motion", motion,
+                            "--seed", str(args.seed), "--duration", str(args.duration), "--quiet"], check=True)
+        for sensors in ("stereo-imu", "mono-imu"):
+            for solver in ("isam2", "lm"):
+                m = _run(ds, work / f"run_{motion}_{sensors}_{solver}", sensors, solver, args.sequential)
+                rows.append({"dataset": f"synthetic {motion} seed {args.seed}", "sensors": sensors, "solver": solver,
+                             **m})
+                print(json.dumps(rows[-1]), flush=True)
+    if SHARED_EUROC.is_dir():
+        for solver in ("isam2", "lm"):
+            m = _run(SHARED_EUROC, work / f"run_euroc_{solver}", "stereo-imu", solver, args.sequential)
+            rows.append({"dataset": "EuRoC V1_01 excerpt", "sensors": "stereo-imu", "solver": solver, **m})
+            print(json.dumps(rows[-1]), flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "runs": rows}, indent=2) + "\n")
+    print("\n| dataset | sensors | solver | ATE (m) | ATE Sim(3) (m) | frames | keyframes | RTF |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if "error" in r:
+            print(f"| {r['dataset']} | {r['sensors']} | {r['solver']} | failed: {r['error']} | | | | |")
+            continue
+        f = lambda k: "n/a" if r.get(k) is None else f"{r[k]:.3f}"  # noqa: E731
+        print(f"| {r['dataset']} | {r['sensors']} | {r['solver']} | {f('ate_rmse')} | {f('ate_scale_rmse')} | "
+              f"{r['frames']} | {r['keyframes']} | {r['rtf']} |")
+
+
+if __name__ == "__main__":
+    main()
