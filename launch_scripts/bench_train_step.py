@@ -1,0 +1,57 @@
+"""Benchmark: seconds per training step of the default (CPU) model, forward + backward + optimiser.
+
+Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
+       [--threads 2] [--stage 1] [--out logs/bench_train_step.json]
+The first two steps (allocation warm-up) are excluded from the median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from frontend.net.config import net_config_from
+from frontend.train.trainer import Trainer, load_config_file, train_config_from
+
+WARMUP_STEPS = 2
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", default="configs/train_cpu.yaml")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=os.cpu_count())
+    ap.add_argument("--stage", type=int, default=1)
+    ap.add_argument("--out", default="logs/bench_train_step.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    net_d, train_d = load_config_file(args.config)
+    cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456)
+    times = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(tmp, cfg, net_config_from(net_d))
+        for _ in range(args.steps + WARMUP_STEPS):
+            t0 = time.perf_counter()
+            tr.train_step()
+            tr.step += 1
+            times.append(time.perf_counter() - t0)
+    steady = times[WARMUP_STEPS:]
+    res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "threads": args.threads,
+           "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
+           "edges": 2 * (cfg.frames - 1) if cfg.edge_radius == 1 else None,
+           "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
+           "max_s": round(max(steady), 3), "steps": len(steady), "date": time.strftime("%Y-%m-%d")}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
