@@ -32,7 +32,9 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     writer = TumWriter(out / TRAJECTORY_FILE)
     handled = 0
-    emit = writer.write_estimates
+
+    def emit(_returned) -> None:
+        writer.write_estimates(backend.pop_new_estimates())
 
     def drain_imu(timeout: float = 0.0) -> bool:
         got = False

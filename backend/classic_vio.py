@@ -74,7 +74,8 @@ class ClassicVioConfig:
         rejection inside the smart factor (a track whose worst error exceeds it contributes nothing).
         min_parallax_deg: a mono track enters once its rays span this angle.
     Initialisation:
-        init_keyframes: keyframes buffered before the first attempt; max_init_keyframes: the buffer
+        init_keyframes: keyframes buffered before the first alignment attempt; static_init_keyframes: a
+        static start (IMU and features at rest) initialises after this many; max_init_keyframes: the buffer
         slides beyond this. max_scale_rel_std: mono alignment accepted below this relative scale std.
         init_retry_every: after a failed attempt, retry every this many keyframes.
         static_flow_px: median track motion over the buffer below which a static IMU window counts.
@@ -99,6 +100,7 @@ class ClassicVioConfig:
     dynamic_outlier_px: float = 10.0
     min_parallax_deg: float = 1.0
     init_keyframes: int = 10
+    static_init_keyframes: int = 3  # a static start initialises as soon as this many keyframes agree
     max_init_keyframes: int = 30
     max_scale_rel_std: float = 0.1
     static_flow_px: float = 1.5
@@ -190,6 +192,7 @@ class ClassicVioBackend:
         self._tracks: dict[int, _Track] = {}
         self._history: dict[int, tuple[float, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._frames: list[FrameEstimate] = []
+        self._emitted = 0
         self._seq = 0
         self.initialised_by: str | None = None  # "static" or "alignment"
         self._gyro_cache: dict[tuple[float, float], np.ndarray] = {}
@@ -254,8 +257,10 @@ class ClassicVioBackend:
             if payload.is_keyframe:
                 self._init_buffer.append(payload)
                 n = len(self._init_buffer) - self.config.init_keyframes
-                if n >= 0 and (n % self.config.init_retry_every == 0
-                               or len(self._init_buffer) >= self.config.max_init_keyframes):
+                early_static = (n < 0 and len(self._init_buffer) >= self.config.static_init_keyframes
+                                and self._static_buffer(self._init_buffer))
+                if early_static or (n >= 0 and (n % self.config.init_retry_every == 0
+                                                or len(self._init_buffer) >= self.config.max_init_keyframes)):
                     self._try_initialise()
             return self._frames[-1] if self._keyframes and payload.is_keyframe else None
         if payload.is_keyframe:
@@ -310,14 +315,28 @@ class ClassicVioBackend:
         self._estimate, self._next_k, self._history = gtsam.Values(), 0, {}
         return out
 
+    def _static_buffer(self, buf: list[TrackedFeaturesPayload]) -> bool:
+        """Whether the buffered keyframes show a body at rest: near-zero feature motion and a static IMU."""
+        times = np.array([p.t for p in buf])
+        first = {int(i): uv for i, uv in zip(buf[0].track_ids, buf[0].uv_left)}
+        last = {int(i): uv for i, uv in zip(buf[-1].track_ids, buf[-1].uv_left)}
+        common = [i for i in first if i in last]
+        # median: robust to the frontend's few gross outliers
+        flow = float(np.median([np.linalg.norm(last[i] - first[i]) for i in common])) if common else np.inf
+        return flow < self.config.static_flow_px and is_static(self._imu.data(), times[0], times[-1], self.gravity)
+
+    def pop_new_estimates(self) -> list[FrameEstimate]:
+        """Online estimates made since the last call, in time order (after initialisation this includes
+        the buffered keyframes, estimated then); each frame appears once."""
+        out = self._frames[self._emitted:]
+        self._emitted = len(self._frames)
+        return out
+
     def _initial_states(self, buf: list[TrackedFeaturesPayload]) -> tuple[ViInitResult, str]:
         imu = self._imu.data()
         times = np.array([p.t for p in buf])
         obs = [{int(i): uv for i, uv in zip(p.track_ids, p.uv_left)} for p in buf]
-        common = [i for i in obs[0] if i in obs[-1]]
-        # median: robust to the frontend's few gross outliers
-        flow = float(np.median([np.linalg.norm(obs[-1][i] - obs[0][i]) for i in common])) if common else np.inf
-        if flow < self.config.static_flow_px and is_static(imu, times[0], times[-1], self.gravity):
+        if self._static_buffer(buf):
             st = static_init(imu, times[0], times[-1], t_state=times[0], gravity=self.gravity)
             n = len(buf)
             return ViInitResult(times, np.repeat(st.T_wb, n, axis=0), np.zeros((n, 3)), st.gyro_bias,

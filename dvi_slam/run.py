@@ -142,7 +142,9 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     k_imu = 0
     n = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
     with TumWriter(out / TRAJECTORY_FILE) as writer:
-        emit = writer.write_estimates
+        def emit(_returned) -> None:
+            writer.write_estimates(be.pop_new_estimates())
+
         for i in range(n):
             t = float(seq.frame_times[i])
             k_end = int(np.searchsorted(seq.imu.t, t, side="right"))
