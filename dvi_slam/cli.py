@@ -168,6 +168,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Generate the built-in synthetic sequence (once) and run the classic system on it."""
+    out = Path(args.out)
+    seq_dir = out / f"synth_seed{args.seed}_{args.motion}"
+    if not (seq_dir / "mav0").is_dir():
+        rc = cmd_synth(argparse.Namespace(out=str(seq_dir), seed=args.seed, duration=args.duration,
+                                          motion=args.motion, stereo=True, width=376, height=240, workers=None,
+                                          quiet=True))
+        if rc:
+            return rc
+    run_args = argparse.Namespace(dataset=str(seq_dir), system="classic", sensors=args.sensors, solver=args.solver,
+                                  window=10, resolution=(376, 240), out=str(out / f"run_{args.sensors}_{args.solver}"),
+                                  sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json)
+    return cmd_run(run_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -215,6 +231,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--timeout", type=float, default=1800.0, help="abort the run after this many seconds")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_run)
+
+    d = sub.add_parser("demo", help="generate the built-in synthetic sequence and run the classic VIO on it")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--duration", type=float, default=30.0)
+    d.add_argument("--motion", choices=["slow", "fast"], default="slow")
+    d.add_argument("--sensors", choices=["stereo-imu", "mono-imu"], default="stereo-imu")
+    d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_demo)
 
     c = sub.add_parser("eval-clips", help="network + DBA mirror on 7-frame clips with ground truth")
     c.add_argument("dataset", help="dataset folder, or 'synthetic' for held-out generator seeds")
