@@ -27,9 +27,10 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
     """Run until the frontend finished and all its feature packets are handled; returns counts."""
     out = Path(out_dir)
     backend = ClassicVioBackend(cameras, imu_noise, solver=solver, window=window, sensors=sensors)
+    # status first: once producers see our data subscriptions, our status subscription already exists
+    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     features = transport.subscribe(TOPIC_FEATURES)
     imu = transport.subscribe(TOPIC_IMU)
-    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     writer = TumWriter(out / TRAJECTORY_FILE)
     handled = 0
 
@@ -53,11 +54,17 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
                 life.touch()
                 emit([backend.add_frame(msg)])
                 handled += 1
+                life.report_progress(handled)
                 if msg.is_keyframe and backend.initialised:
                     transport.publish(TOPIC_STATE, backend.estimate())
             else:
                 life.check_alive()
         drain_imu(timeout=TRAILING_IMU_WAIT_S)
+        if backend.pending_frames:
+            log.warning("backend: %d final frame(s) had no IMU up to their timestamp and got no pose",
+                        backend.pending_frames)
+        if not backend.initialised:
+            log.warning("backend: never initialised (%d frames): no poses", handled)
         keyframes = backend.keyframe_trajectory()
         write_tum(out / KEYFRAMES_FILE, keyframes)
         life.announce(FINISHED, handled, f"keyframes={len(keyframes)}")

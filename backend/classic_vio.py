@@ -232,6 +232,11 @@ class ClassicVioBackend:
             np.array([b.accelerometer() for b in bs]).reshape(-1, 3))
 
     @property
+    def pending_frames(self) -> int:
+        """Frames still waiting for IMU up to their timestamp."""
+        return len(self._pending)
+
+    @property
     def initialised(self) -> bool:
         """Whether the window holds states (initialisation succeeded)."""
         return bool(self._keyframes)

@@ -1,4 +1,4 @@
-"""``dvi-slam`` command line: ``synth``, ``info``, ``eval`` (later issues add run, compare, train, demo).
+"""``dvi-slam`` command line: synth, info, eval, run, demo, train, eval-clips, confidence.
 
 Each subcommand module is imported only when it runs, so ``dvi-slam info`` never loads torch.
 Exit codes: 0 success, 2 bad input (a DataError: file and line are printed), 1 anything else.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 
@@ -149,15 +150,26 @@ def cmd_run(args: argparse.Namespace) -> int:
                      resolution=args.resolution, timeout_s=args.timeout, max_frames=args.max_frames,
                      realtime=args.realtime)
     seq = open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=args.resolution)
-    if seq.imu is None:
-        raise DataError("the classic system needs IMU data (imu0)", args.dataset)
+    if seq.imu is None or seq.imu_noise is None:
+        raise DataError("the classic system needs IMU data and its noise parameters (imu0/sensor.yaml)",
+                        args.dataset)
+    if args.sensors == "stereo-imu" and len(seq.cameras) < 2:
+        raise DataError("stereo-imu needs two cameras; use --sensors mono-imu", args.dataset)
+    if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
+        raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
+    # a SIGTERM / SIGHUP to this process must still stop the children (the finally blocks do that)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda *_: sys.exit(143))
     try:
         timing = run_sequential(seq, out, opt) if args.sequential else launch(args.dataset, out, opt)
     except RunFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return exc.code if exc.code == EXIT_BAD_INPUT else 1
     metrics = evaluate_run(seq, out, opt, timing, args.sequential)
+    if metrics["frames"] == 0:
+        print(f"error: the {args.system} backend never initialised: no poses (see {out})", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(metrics))
     else:

@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import resource
+import signal
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,7 @@ def common_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config (TLS, auth, wider endpoints)")
     p.add_argument("--out", default=None, help="folder for outputs and the process report")
     p.add_argument("--idle-timeout", type=float, default=60.0, help="s without input before giving up")
+    p.add_argument("--die-with-parent", action="store_true", help="exit when the starting process dies")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -70,10 +72,24 @@ def _report(args, process: str, extra: dict, t0: float) -> None:
          **extra}))
 
 
+def _die_with_parent() -> None:
+    """Ask the kernel to SIGTERM this process when its parent dies (Linux), so no orphan keeps running."""
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
 def _main(process: str, argv, build, run) -> int:
     p = common_parser(f"dvi-{process}")
     build(p)
     args = p.parse_args(argv)
+    if args.die_with_parent:
+        _die_with_parent()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run finally blocks: sessions close cleanly
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format=f"%(asctime)s {process} %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     t0 = time.time()
@@ -85,7 +101,8 @@ def _main(process: str, argv, build, run) -> int:
         print(f"{process}: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # any failure ends the process with a clear message and a non-zero code
-        logging.getLogger(process).error("%s: %s", type(exc).__name__, exc)
+        logging.getLogger(process).error("%s: %s", type(exc).__name__, exc,
+                                         exc_info=args.verbose or not isinstance(exc, RuntimeError))
         return 1
     _report(args, process, extra, t0)
     return 0
@@ -101,7 +118,9 @@ def main_player(argv=None) -> int:
 
         imu_topic_subs = 1 if seq.imu is not None else 0
         expect = {"frames": 1, **({"imu": imu_topic_subs} if imu_topic_subs else {})}
-        return {"frames": play(seq, transport, realtime=args.realtime, max_frames=args.max_frames, expect=expect)}
+        consumers = ("frontend", "backend") if imu_topic_subs else ("frontend",)
+        return {"frames": play(seq, transport, realtime=args.realtime, max_frames=args.max_frames, expect=expect,
+                               consumers=consumers, idle_timeout_s=args.idle_timeout)}
 
     return _main("player", argv, build, run)
 

@@ -36,7 +36,12 @@ PLOT_FILE = "trajectory.png"
 
 
 class RunFailed(RuntimeError):
-    """A process of the run failed; the message names it and quotes its last log lines."""
+    """A process of the run failed; the message names it and quotes its last log lines. ``code`` is the
+    failing process's exit code (2: bad input)."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
 
 
 @dataclass
@@ -78,7 +83,7 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
     ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
     res = "native" if opt.resolution is None else f"{opt.resolution[0]}x{opt.resolution[1]}"
     base = [dataset, "--sensors", opt.sensors, "--resolution", res, "--namespace", ns, "--out", str(out),
-            "--idle-timeout", str(opt.idle_timeout_s)]
+            "--idle-timeout", str(opt.idle_timeout_s), "--die-with-parent"]
     argv = {
         "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
                            "--system", opt.system],
@@ -104,11 +109,12 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
             failed = [n for n, c in codes.items() if c not in (None, 0)]
             if failed:
                 n = failed[0]
-                raise RunFailed(f"{n} exited with code {codes[n]}:\n{_tail(logs[n])}")
+                raise RunFailed(f"{n} exited with code {codes[n]}:\n{_tail(logs[n])}", code=codes[n])
             if codes["backend"] == 0:
                 break
             if time.time() - t0 > opt.timeout_s:
-                raise RunFailed(f"run did not finish within {opt.timeout_s:.0f} s")
+                tails = "\n".join(f"--- {n}:\n{_tail(logs[n], 5)}" for n in procs)
+                raise RunFailed(f"run did not finish within {opt.timeout_s:.0f} s\n{tails}")
         deadline = time.time() + SHUTDOWN_GRACE_S
         for n, p in procs.items():
             try:
@@ -166,17 +172,26 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     return {"wall_s": time.time() - t0}
 
 
+def _read_or_empty(path: Path):
+    """A TUM file's trajectory; an empty one if the file has no poses (e.g. never initialised)."""
+    from dvi_common.data.types import Trajectory
+
+    if path.is_file() and any(line.strip() and not line.startswith("#") for line in path.read_text().splitlines()):
+        return read_tum(path)
+    return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+
+
 def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool) -> dict:
     """Write metrics.json and the trajectory plot for a finished run."""
     from dvi_common.evaluation import evaluate
     from dvi_common.plotting import plot_trajectories
 
-    traj = read_tum(out / TRAJECTORY_FILE)
-    kfs = read_tum(out / KEYFRAMES_FILE) if (out / KEYFRAMES_FILE).is_file() else None
+    traj = _read_or_empty(out / TRAJECTORY_FILE)
+    kfs = _read_or_empty(out / KEYFRAMES_FILE)
     duration = seq.duration()
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
-               "keyframes": 0 if kfs is None else len(kfs), "wall_s": round(timing["wall_s"], 3),
+               "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),
                "rtf": round(timing["wall_s"] / duration, 4) if duration > 0 else None}
     rss = {}
@@ -190,6 +205,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         rss["sequential"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
     metrics["peak_rss_mb"] = rss
     gt = seq.ground_truth
+    metrics["ate_rmse"] = metrics["ate_scale_rmse"] = None
     if gt is not None and len(traj) >= 3:
         r_se3 = evaluate(traj, gt, align="se3")
         r_sim3 = evaluate(traj, gt, align="sim3")
@@ -197,7 +213,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
                         "rpe_trans_rmse": r_se3.rpe_trans_rmse, "n_matched": r_se3.n_matched,
                         "gt_length_m": round(r_se3.gt_matched.length(), 3),
                         "est_length_m": round(traj.length(), 3)})
-        if kfs is not None and len(kfs) >= 3:
+        if len(kfs) >= 3:
             metrics["keyframe_ate_rmse"] = evaluate(kfs, gt, align="se3").ate_rmse
         plot_trajectories(r_se3, out / PLOT_FILE, title=f"{opt.system} {opt.sensors} {opt.solver} on {seq.name}")
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")

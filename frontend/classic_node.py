@@ -15,6 +15,7 @@ log = logging.getLogger(__name__)
 
 PROCESS = "frontend"
 UPSTREAM = "player"
+DOWNSTREAM = "backend"
 
 
 def run_classic_frontend(transport, cameras: list[PinholeCamera], config: ClassicFrontendConfig | None = None,
@@ -25,8 +26,9 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
     arrives for ``idle_timeout_s``.
     """
     frontend = ClassicFrontend(cameras, config)
+    # status first: once the player sees our data subscription, our status subscription already exists
+    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, downstream=(DOWNSTREAM,), idle_timeout_s=idle_timeout_s)
     frames = transport.subscribe(TOPIC_FRAMES)
-    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     if not transport.wait_for_subscribers(TOPIC_FEATURES, 1, timeout=wait_subscribers_s):
         raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FEATURES}' after {wait_subscribers_s:.0f} s")
     done = 0
@@ -39,9 +41,12 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
             life.touch()
             frame = Frame(msg.frame_index, msg.header.stamp, msg.images, msg.depth)
             payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
+            life.wait_for_credit(done)
             transport.publish(TOPIC_FEATURES, payload)
             done += 1
+            life.report_progress(done)
         life.announce(FINISHED, done)
+        life.wait_drained(done)
     except Exception as exc:
         life.announce(ERROR, done, str(exc))
         raise

@@ -25,7 +25,8 @@ from .types import Frame, ImuData, ImuNoise, PinholeCamera, Trajectory
 
 log = logging.getLogger(__name__)
 
-_RIG_TOLERANCE_RAD = 1e-9  # relative rotation below this counts as an already-rectified rig
+_RIG_TOLERANCE_RAD = 1e-9
+QUAT_NORM_TOLERANCE = 1e-2  # ground-truth quaternions further from unit norm are corrupt, not rounding  # relative rotation below this counts as an already-rectified rig
 
 
 @dataclass
@@ -50,7 +51,11 @@ def load_euroc_yaml(path: Path) -> dict:
     """Parse an EuRoC ``sensor.yaml`` (which starts with an OpenCV ``%YAML:1.0`` line PyYAML rejects)."""
     if not path.is_file():
         raise DataError("file not found", path)
-    text = "\n".join(l for l in path.read_text().splitlines() if not l.lstrip().startswith("%"))
+    try:
+        raw = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not UTF-8 text ({exc.reason})", path) from None
+    text = "\n".join(l for l in raw.splitlines() if not l.lstrip().startswith("%"))
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -83,7 +88,12 @@ def _read_camera_yaml(path: Path, name: str, T_b_imu_inv: np.ndarray) -> Pinhole
     model = cfg.get("distortion_model", "radial-tangential")
     if model not in ("radial-tangential", "radtan", "none"):
         raise DataError(f"unsupported distortion_model {model!r} (radial-tangential only)", path)
-    dist = np.asarray(cfg.get("distortion_coefficients", [0, 0, 0, 0]), dtype=np.float64)
+    try:
+        dist = np.asarray(cfg.get("distortion_coefficients", [0, 0, 0, 0]), dtype=np.float64).ravel()
+    except (ValueError, TypeError):
+        raise DataError("distortion_coefficients must be numbers", path) from None
+    if len(dist) not in (4, 5) or not np.all(np.isfinite(dist)):
+        raise DataError(f"radial-tangential needs 4 or 5 finite distortion coefficients, got {len(dist)}", path)
     # body = IMU frame: body-from-camera = (B-from-imu)^-1 @ B-from-camera
     T_bc = T_b_imu_inv @ _T_BS(cfg, path)
     return PinholeCamera(name, w, h, fx, fy, cx, cy, dist, T_bc)
@@ -167,6 +177,8 @@ class EurocSequence(Sequence):
                 self.frame_times = t[check_increasing(t, tab.path, tab.lines)]
                 self.raw_camera_counts["cam0"] = 0
             return
+        if "cam0" not in names:
+            raise DataError("cam1/ without cam0/: the reference camera must be cam0", self.root)
         if not self.options.stereo:
             names = names[:1]
         raw = {n: _read_camera_yaml(self.root / n / "sensor.yaml", n, T_imu_B) for n in names}
@@ -249,12 +261,19 @@ class EurocSequence(Sequence):
             return
         scale = 1000.0
         if (d / "sensor.yaml").is_file():
-            scale = float(load_euroc_yaml(d / "sensor.yaml").get("depth_scale", scale))
+            try:
+                scale = float(load_euroc_yaml(d / "sensor.yaml").get("depth_scale", scale))
+            except (TypeError, ValueError):
+                raise DataError("depth_scale must be a number", d / "sensor.yaml") from None
+            if not np.isfinite(scale) or scale <= 0:
+                raise DataError(f"depth_scale must be positive, got {scale}", d / "sensor.yaml")
         tab = read_table(d / "data.csv", n_numeric=1, text_cols=1, sep=",")
         # match on the same float -> ns rounding as frame_times (ns_to_s); the raw ns of ~1.4e18 stamps
         # does not survive a float64 round trip, so comparing it with round(frame_times * 1e9) would miss
         t = ns_to_s(tab.first, tab.path, tab.lines)
-        ns = np.round(t * 1e9).astype(np.int64)
+        keep = check_increasing(t, tab.path, tab.lines)
+        ns = np.round(t[keep] * 1e9).astype(np.int64)
+        tab.extra = [e for e, k in zip(tab.extra, keep) if k]
         by_ns = {int(n): d / "data" / e[0] for n, e in zip(ns, tab.extra)}
         frame_ns = np.round(self.frame_times * 1e9).astype(np.int64)
         self._depth_paths = [by_ns.get(int(n)) for n in frame_ns]
@@ -274,6 +293,11 @@ class EurocSequence(Sequence):
             keep = check_increasing(t, tab.path, tab.lines)
             v, t = tab.values[keep], t[keep]
             q_xyzw = v[:, [5, 6, 7, 4]]
+            norms = np.linalg.norm(q_xyzw, axis=1)
+            bad = np.nonzero(np.abs(norms - 1.0) > QUAT_NORM_TOLERANCE)[0]
+            if len(bad):
+                raise DataError(f"quaternion norm {norms[bad[0]]:.4f} is not 1", tab.path, int(tab.lines[keep][bad[0]]))
+            q_xyzw = q_xyzw / norms[:, None]
             T_wS = T_from_pos_quat(v[:, 1:4], q_xyzw)
             vel = bg = ba = None
             if v.shape[1] >= 17:

@@ -1,7 +1,8 @@
 """Player: streams a :class:`Sequence` as timestamped camera frames and IMU batches.
 
 Ordering contract (what the frontend and backend rely on): all IMU samples with ``t <= t_frame`` are
-published before the frame at ``t_frame``; after the last frame a ``finished`` status follows.
+published before the frame at ``t_frame``; after the last frame a ``finished`` status follows. The player
+keeps at most a window of frames ahead of its slowest consumer (see :mod:`.lifecycle`).
 """
 
 from __future__ import annotations
@@ -13,11 +14,10 @@ import numpy as np
 
 from ..data.sequence import Sequence
 from ..errors import DataError
-from ..payloads import CameraFramePayload, Header, ImuBatchPayload, StatusPayload
+from ..payloads import CameraFramePayload, Header, ImuBatchPayload
 from ..transport.base import TOPIC_FRAMES as FRAMES
 from ..transport.base import TOPIC_IMU as IMU
-from ..transport.base import TOPIC_STATUS as STATUS
-from .lifecycle import ERROR, FINISHED, status_message
+from .lifecycle import ERROR, FINISHED, Lifecycle
 
 log = logging.getLogger(__name__)
 
@@ -25,16 +25,19 @@ PROCESS = "player"
 
 
 def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None = None,
-         wait_subscribers_s: float = 30.0, expect: dict[str, int] | None = None) -> int:
+         wait_subscribers_s: float = 30.0, expect: dict[str, int] | None = None,
+         consumers: tuple[str, ...] = (), idle_timeout_s: float = 60.0) -> int:
     """Publish the sequence; returns the number of frames sent.
 
     Args:
-        realtime: playback speed (1.0 = recorded rate); 0 sends as fast as the transport accepts
-            (reliable + blocking, so nothing is dropped, the consumers set the pace).
+        realtime: playback speed (1.0 = recorded rate); 0 sends as fast as the consumers go.
         max_frames: stop after this many frames.
         expect: topic -> number of subscribers to wait for before streaming.
+        consumers: processes whose progress reports pace the player (flow control) and which must
+            acknowledge every frame before the player returns; empty: no pacing (in-process use).
     """
     expect = expect or {FRAMES: 1}
+    life = Lifecycle(transport, PROCESS, downstream=consumers, idle_timeout_s=idle_timeout_s)
     for topic, n in expect.items():
         if not transport.wait_for_subscribers(topic, n, timeout=wait_subscribers_s):
             raise TimeoutError(f"player: no subscriber on '{topic}' after {wait_subscribers_s:.0f} s")
@@ -59,6 +62,7 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
             except DataError as exc:  # a corrupt image: report it, keep streaming the rest
                 log.error("player: skipping frame %d: %s", i, exc)
                 continue
+            life.wait_for_credit(sent)
             if realtime > 0:
                 delay = (t - t_seq0) / realtime - (time.monotonic() - t_wall0)
                 if delay > 0:
@@ -72,11 +76,12 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
                 transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])),
                                                        imu.t[k_imu:k_end], imu.gyro[k_imu:k_end],
                                                        imu.accel[k_imu:k_end]))
-        transport.publish(STATUS, StatusPayload(Header(STATUS, 0, time.time()), PROCESS, FINISHED,
-                                                status_message(sent)))
+        life.announce(FINISHED, sent)
+        life.wait_drained(sent)
     except Exception as exc:
-        transport.publish(STATUS, StatusPayload(Header(STATUS, 0, time.time()), PROCESS, ERROR,
-                                                status_message(sent, str(exc))))
+        life.announce(ERROR, sent, str(exc))
         raise
+    finally:
+        life.close()
     log.info("player: sent %d frames", sent)
     return sent

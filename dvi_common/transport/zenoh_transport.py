@@ -301,7 +301,7 @@ class ZenohTransport(Transport):
                 # and waiting cannot be missed; POLL_S bounds the staleness either way.
                 deadline = time.monotonic() + timeout
                 while True:
-                    if len(tokens) >= count and pub.matching_status:
+                    if len(tokens) >= count and pub.matching_status.matching:
                         return True
                     remaining = deadline - time.monotonic()
                     if remaining <= 0:
