@@ -85,6 +85,9 @@ def test_resume_is_exact(tmp_path):
     for (na, pa), (nb, pb) in zip(a.model.state_dict().items(), b2.model.state_dict().items()):
         assert torch.equal(pa, pb), na
     assert (tmp_path / "b" / "log.csv").read_text().count("\n") == 4  # header + 3 steps
+    # a stage mismatch in the same folder is refused
+    with pytest.raises(ValueError, match="stage-1 run"):
+        Trainer(tmp_path / "b", TrainConfig(**{**cfg, "stage": 2, "init_from": "x"}), TINY)
 
 
 def test_onnx_matches_torch(tmp_path):
@@ -106,8 +109,15 @@ def test_onnx_matches_torch(tmp_path):
 
 
 def test_stage3_step_trains_only_imu_confidence(tmp_path):
+    from frontend.train.trainer import save_checkpoint
+
     torch.manual_seed(0)
-    cfg = TrainConfig(stage=3, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2)
+    prev = tmp_path / "stage2.pt"
+    save_checkpoint(prev, DVINet(TINY), None, None, 0, TINY, TrainConfig(stage=2))
+    cfg = TrainConfig(stage=3, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2,
+                      init_from=str(prev))
+    with pytest.raises(ValueError, match="init-from"):
+        Trainer(tmp_path / "s3x", TrainConfig(stage=3), TINY)
     tr = Trainer(tmp_path / "s3", cfg, TINY)
     before = {k: v.clone() for k, v in tr.model.state_dict().items()}
     m = tr.train_step()

@@ -58,6 +58,17 @@ class TrainConfig:
     losses: LossWeights = field(default_factory=LossWeights)
 
 
+WARMUP_FRACTION = 0.01
+
+
+def lr_factor(step: int, total: int) -> float:
+    """Learning-rate multiplier: linear warm-up over the first 1 %, then linear decay to 0 at ``total``."""
+    warm = max(1, int(WARMUP_FRACTION * total))
+    if step < warm:
+        return (step + 1) / warm
+    return max(0.0, (total - step) / max(total - warm, 1))
+
+
 def train_config_from(data: dict | None = None, **overrides) -> TrainConfig:
     data = dict(data or {})
     data.update({k: v for k, v in overrides.items() if v is not None})
@@ -117,6 +128,17 @@ class Trainer:
         if ck_path.is_file():
             ck = torch.load(ck_path, map_location="cpu", weights_only=False)
             net_cfg = net_config_from(ck["net_config"])
+            saved = ck.get("train_config", {})
+            if saved.get("stage", train_cfg.stage) != train_cfg.stage:
+                raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
+                                 f"{train_cfg.stage}")
+            for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed"):
+                if key in saved and saved[key] != getattr(train_cfg, key):
+                    log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
+                                getattr(train_cfg, key))
+                    setattr(train_cfg, key, saved[key])
+        elif train_cfg.stage > 1 and not train_cfg.init_from:
+            raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
         self.net_cfg = net_cfg
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
@@ -124,17 +146,38 @@ class Trainer:
             self.model.load_state_dict(prev["model"])
         params = set_trainable(self.model, train_cfg.stage)
         self.opt = torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-        self.sched = torch.optim.lr_scheduler.OneCycleLR(self.opt, train_cfg.lr, total_steps=train_cfg.steps + 100,
-                                                         pct_start=0.01, cycle_momentum=False,
-                                                         anneal_strategy="linear")
+        # the learning rate is a pure function of the step (warm-up, then linear decay to zero at
+        # ``steps``), so resuming needs no scheduler state and a changed ``--steps`` is honoured
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, self.cfg.steps))
         self.step = 0
         if ck_path.is_file():
             self.model.load_state_dict(ck["model"])
             self.opt.load_state_dict(ck["optimizer"])
-            self.sched.load_state_dict(ck["scheduler"])
             self.step = int(ck["step"])
+            self._set_step_lr()
             torch.set_rng_state(ck["torch_rng"])
+            self._truncate_log(self.step)
             log.info("resumed %s at step %d", ck_path, self.step)
+
+    def _set_step_lr(self) -> None:
+        self.sched.last_epoch = self.step
+        for g, base in zip(self.opt.param_groups, self.sched.base_lrs):
+            g["lr"] = base * lr_factor(self.step, self.cfg.steps)
+
+    def _truncate_log(self, step: int) -> None:
+        """Drop log rows of steps after the checkpoint (they are re-run after a crash or kill)."""
+        path = self.out / "log.csv"
+        if not path.is_file():
+            return
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        kept = [r for r in rows if int(r["step"]) <= step]
+        if len(kept) != len(rows):
+            with open(path, "w", newline="") as fh:
+                wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
+                wr.writeheader()
+                wr.writerows(kept)
+            log.info("log.csv: dropped %d row(s) after the checkpoint step %d", len(rows) - len(kept), step)
 
     def fm_mode(self) -> str:
         return "off" if self.cfg.stage == 1 else "learned"
@@ -180,7 +223,13 @@ class Trainer:
             bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress)
             while self.step < end:
                 t0 = time.time()
-                m = self.train_step()
+                try:
+                    m = self.train_step()
+                except KeyboardInterrupt:
+                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
+                                    self.net_cfg, c)
+                    log.info("interrupted: checkpoint written at step %d", self.step)
+                    raise
                 self.step += 1
                 wr.writerow({"step": self.step, "seconds": round(time.time() - t0, 3),
                              **{k: round(v, 5) for k, v in m.items()}})
