@@ -1,7 +1,7 @@
 """``dvi-slam run``: start player, frontend and backend processes, wait, then evaluate.
 
-Also :func:`run_sequential`: the same modules in one process and one thread (deterministic), with every
-payload round-tripped through the wire codec, for tests and reproducible experiments.
+Also :func:`run_sequential`: the same modules in one process and one thread (deterministic), with frame
+and feature payloads round-tripped through the wire codec, for tests and reproducible experiments.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     """Player -> frontend -> backend in one thread, payloads through encode/decode; same outputs as launch."""
     from backend.classic_vio import ClassicVioBackend
     from dvi_common.data.types import Frame
-    from dvi_common.payloads import Header
+    from dvi_common.payloads import CameraFramePayload, Header
     from dvi_common.transport import codec
     from frontend.classic import ClassicFrontend
 
@@ -162,7 +162,9 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
             except DataError as exc:
                 log.error("skipping frame %d: %s", i, exc)
                 continue
-            payload = fe.process(Frame(i, t, f.images, f.depth), Header("features", i, t))
+            fp = codec.decode(CameraFramePayload, codec.encode(CameraFramePayload(Header("frames", i, t), i, f.images,
+                                                                                 f.depth)))
+            payload = fe.process(Frame(i, t, fp.images, fp.depth), Header("features", i, t))
             payload = codec.decode(type(payload), codec.encode(payload))
             emit([be.add_frame(payload)])
         k_end = int(np.searchsorted(seq.imu.t, float(seq.frame_times[n - 1]) + 0.1, side="right"))
