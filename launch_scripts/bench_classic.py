@@ -45,13 +45,13 @@ def main() -> None:
         for sensors in ("stereo-imu", "mono-imu"):
             for solver in ("isam2", "lm"):
                 m = _run(ds, work / f"run_{motion}_{sensors}_{solver}", sensors, solver, args.sequential)
-                rows.append({"dataset": f"synthetic {motion} seed {args.seed}", "sensors": sensors, "solver": solver,
-                             **m})
+                rows.append({**m, "dataset": f"synthetic {motion} seed {args.seed}", "sensors": sensors,
+                             "solver": solver})
                 print(json.dumps(rows[-1]), flush=True)
     if SHARED_EUROC.is_dir():
         for solver in ("isam2", "lm"):
             m = _run(SHARED_EUROC, work / f"run_euroc_{solver}", "stereo-imu", solver, args.sequential)
-            rows.append({"dataset": "EuRoC V1_01 excerpt", "sensors": "stereo-imu", "solver": solver, **m})
+            rows.append({**m, "dataset": "EuRoC V1_01 excerpt", "sensors": "stereo-imu", "solver": solver})
             print(json.dumps(rows[-1]), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "runs": rows}, indent=2) + "\n")
