@@ -14,6 +14,6 @@ train:
   frames: 7
   iters: 15
   edge_radius: 1
-  lr: 2.5e-4
+  lr: 1.0e-4  # batch of one clip: a lower rate than DROID's 2.5e-4 (batch 4); 2.5e-4 diverged here
   steps: 20000
   checkpoint_every: 25

@@ -28,6 +28,7 @@ T_BODY_CAM0_OFFSET = np.array([0.05, 0.03, -0.02])  # camera lever arm in body (
 FLIGHT_RADIUS_M = 1.6
 IMAGE_NOISE_STD = 1.5  # grey levels, before quantisation
 START_TIME_NS = 1_000_000_000  # first timestamp, nonzero like a real recording
+MAX_CLIP_FRAME_STEP = {"slow": 3, "fast": 2}
 _STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
 
 
@@ -163,11 +164,13 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
     Args:
         seed: world seed; training draws a new one per step, evaluation uses held-out seeds.
         motion: ``slow`` / ``fast`` or None to draw one.
-        frame_step: camera frames (at 20 Hz) between clip frames, or None to draw 1..4.
+        frame_step: camera frames (at 20 Hz) between clip frames, or None to draw 1..MAX_CLIP_FRAME_STEP.
     """
     rng = np.random.default_rng([seed, 7919])
     motion = motion or str(rng.choice(["slow", "fast"]))
-    step = frame_step or int(rng.integers(1, 5))
+    # camera frames (20 Hz) between clip frames: large enough for parallax, small enough that the flow
+    # stays within what the correlation lookup can find from a zero-motion start
+    step = frame_step or int(rng.integers(1, MAX_CLIP_FRAME_STEP[motion] + 1))
     cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * step / 20.0 + 0.5, motion=motion, width=width,
                       height=height, image_noise_std=float(rng.uniform(0.5, 3.0)),
                       texture_seed=int(rng.integers(0, 4)))
