@@ -20,6 +20,7 @@ import logging
 from dataclasses import dataclass
 
 import gtsam
+import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 log = logging.getLogger(__name__)
@@ -39,12 +40,15 @@ class SolverOptions:
         lm_iterations: LM iterations per update (LmWindow).
         isam2_relinearize_threshold: iSAM2 relinearisation threshold (tangent-space norm).
         isam2_extra_updates: empty iSAM2 updates after each keyframe (more relinearisation).
+        isam2_rebuild_stale: re-create the iSAM2 smoother in one batch at the current estimate when a
+            state's estimate stays further than the relinearisation threshold from its linearisation point.
     """
 
     window: int = 10
     lm_iterations: int = 4
     isam2_relinearize_threshold: float = 0.01
     isam2_extra_updates: int = 1
+    isam2_rebuild_stale: bool = True
 
 
 class _WindowBase:
@@ -77,6 +81,7 @@ class Isam2Window(_WindowBase):
         self._slots: dict[int, int] = {}
         self._fallback: LmWindow | None = None
         self.fallbacks = 0
+        self.rebuilds = 0
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -125,9 +130,87 @@ class Isam2Window(_WindowBase):
         for h in consumed:
             self._keys.pop(h), self._slots.pop(h, None), self._factors.pop(h, None)
         self._keyframes = [j for j in self._keyframes if j not in marg]
+        self._anchor_marginals()
+        if self.options.isam2_rebuild_stale and self._stale():
+            self._rebuild(k)
         self._estimate = self._smoother.calculateEstimate()
         self._marginals = self._marginal_factors()
         return self._estimate, consumed
+
+    def _anchor_marginals(self) -> None:
+        """Give the smoother's new marginal factors their linearisation point.
+
+        ``ISAM2.marginalizeLeaves`` stores the marginal as a ``LinearContainerFactor`` *without* a
+        linearisation point (its nonlinear error is 0 everywhere; it only makes sense on the delta from
+        the smoother's current, frozen linearisation point). :meth:`_rebuild` moves the marginals into a
+        new smoother linearised elsewhere, so each new marginal is replaced by the same linear factor
+        anchored at the point it was computed at (as :class:`LmWindow` carries its priors); the anchored
+        factor is relinearised consistently (gradient-corrected) and is also what :meth:`_fall_back`
+        hands to the LM window.
+        """
+        mine = set(self._slots.values())
+        g = self._smoother.getFactors()
+        theta = self._smoother.getLinearizationPoint()
+        new, graph = [], gtsam.NonlinearFactorGraph()
+        for i in range(g.size()):
+            f = g.at(i)
+            if i in mine or f is None or not isinstance(f, gtsam.LinearContainerFactor):
+                continue
+            lin, far = gtsam.Values(), gtsam.Values()
+            for key in f.keys():
+                c = gtsam.Symbol(key).chr()
+                if c == ord("x"):
+                    p = theta.atPose3(key)
+                    lin.insert(key, p), far.insert(key, p.retract(np.ones(6)))
+                elif c == ord("v"):
+                    v = theta.atVector(key)
+                    lin.insert(key, v), far.insert(key, v + 1.0)
+                else:
+                    bb = theta.atConstantBias(key)
+                    lin.insert(key, bb), far.insert(key, gtsam.imuBias.ConstantBias(bb.accelerometer() + 1.0,
+                                                                                     bb.gyroscope() + 1.0))
+            if f.error(far) != 0.0:
+                continue  # already anchored
+            new.append(i)
+            graph.add(gtsam.LinearContainerFactor(f.factor(), lin))
+        if new:
+            self._smoother.update(graph, gtsam.Values(), {}, new)
+
+    def _stale(self) -> bool:
+        """Whether some state's estimate is further from its linearisation point than the
+        relinearisation threshold after the updates. iSAM2 relinearises every such state except the
+        ones it keeps fixed because they touch a marginal factor (GTSAM's ``fixedVariables_``). Smart
+        factors link the marginalised keyframe to most of the window, so after the first marginalisation
+        most window states stay at a stale linearisation point and the updates are linear steps around
+        it; on mono the weakly observed scale drifts (fast synthetic sequence: ATE 0.36 m vs 0.06 m)."""
+        delta = self._smoother.getDelta()
+        thr = max(self.options.isam2_relinearize_threshold, 1e-9)
+        v = delta.vector()
+        return v.size > 0 and float(np.max(np.abs(v))) > thr
+
+    def _rebuild(self, k: int) -> None:
+        """Re-create the smoother in one batch at the current estimate: all window factors plus the
+        (anchored) marginal priors, none fixed."""
+        estimate = self._smoother.calculateEstimate()
+        marginals = self._marginal_factors()
+        handles = list(self._factors)
+        graph = gtsam.NonlinearFactorGraph()
+        for h in handles:
+            graph.add(self._factors[h])
+        for f in marginals:
+            graph.add(f)
+        stamps = {key: float(gtsam.Symbol(key).index()) for key in estimate.keys()}
+        smoother = self._new_smoother()
+        try:
+            smoother.update(graph, estimate, stamps, [])
+        except RuntimeError as exc:
+            if "ndetermin" not in str(exc):
+                raise
+            log.info("iSAM2 rebuild at keyframe %d skipped (indeterminate system)", k)
+            return
+        self._smoother = smoother
+        self._slots = dict(zip(handles, smoother.getISAM2Result().getNewFactorsIndices()))
+        self.rebuilds += 1
 
     def _marginal_factors(self) -> list[gtsam.NonlinearFactor]:
         mine = set(self._slots.values())
