@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dvi_common.data.types import EUROC_IMU_NOISE as N
@@ -13,7 +14,15 @@ from frontend.dba import DbaSettings, ImuTerms, _imu_linearisation, vi_dba_step
 from frontend.imu_torch import preintegrate
 from frontend.projective import projective_transform
 
-torch.set_default_dtype(torch.float64)
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """These checks need float64; restore the default so other test modules are unaffected."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 FRAME_GAP = 0.25  # s between clip frames
 
 
