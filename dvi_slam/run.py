@@ -137,6 +137,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     from backend.classic_vio import ClassicVioBackend
     from dvi_common.data.types import Frame
     from dvi_common.payloads import CameraFramePayload, Header
+    from dvi_common.pipeline.player import TRAILING_IMU_S, imu_index_after
     from dvi_common.transport import codec
     from frontend.classic import ClassicFrontend
 
@@ -153,7 +154,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
 
         for i in range(n):
             t = float(seq.frame_times[i])
-            k_end = int(np.searchsorted(seq.imu.t, t, side="right"))
+            k_end = imu_index_after(seq.imu, t)
             for k in range(k_imu, k_end):
                 emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
             k_imu = k_end
@@ -167,7 +168,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
             payload = fe.process(Frame(i, t, fp.images, fp.depth), Header("features", i, t))
             payload = codec.decode(type(payload), codec.encode(payload))
             emit([be.add_frame(payload)])
-        k_end = int(np.searchsorted(seq.imu.t, float(seq.frame_times[n - 1]) + 0.1, side="right"))
+        k_end = imu_index_after(seq.imu, float(seq.frame_times[n - 1]) + TRAILING_IMU_S)
         for k in range(k_imu, k_end):
             emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
     write_tum(out / KEYFRAMES_FILE, be.keyframe_trajectory())

@@ -22,6 +22,12 @@ from .lifecycle import ERROR, FINISHED, Lifecycle
 log = logging.getLogger(__name__)
 
 PROCESS = "player"
+TRAILING_IMU_S = 0.1  # IMU streamed past the last frame, so the backend can propagate up to it
+
+
+def imu_index_after(imu, t: float) -> int:
+    """Index one past the last IMU sample with stamp <= t."""
+    return int(np.searchsorted(imu.t, t, side="right"))
 
 
 def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None = None,
@@ -47,16 +53,20 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
     t_wall0 = time.monotonic()
     t_seq0 = float(seq.frame_times[0]) if n else 0.0
     sent = 0
+
+    def send_imu_until(t: float) -> None:
+        nonlocal k_imu
+        k_end = imu_index_after(imu, t)
+        if k_end > k_imu:
+            transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])), imu.t[k_imu:k_end],
+                                                   imu.gyro[k_imu:k_end], imu.accel[k_imu:k_end]))
+            k_imu = k_end
+
     try:
         for i in range(n):
             t = float(seq.frame_times[i])
             if imu is not None:
-                k_end = int(np.searchsorted(imu.t, t, side="right"))
-                if k_end > k_imu:
-                    transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])),
-                                                           imu.t[k_imu:k_end], imu.gyro[k_imu:k_end],
-                                                           imu.accel[k_imu:k_end]))
-                    k_imu = k_end
+                send_imu_until(t)
             try:
                 frame = seq.frame(i)
             except DataError as exc:  # a corrupt image: report it, keep streaming the rest
@@ -69,13 +79,8 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
                     time.sleep(delay)
             transport.publish(FRAMES, CameraFramePayload(Header(FRAMES, 0, t), i, frame.images, frame.depth))
             sent += 1
-        if imu is not None and k_imu < len(imu.t) and n:
-            # trailing IMU up to a little after the last frame lets the backend propagate to it
-            k_end = int(np.searchsorted(imu.t, float(seq.frame_times[n - 1]) + 0.1, side="right"))
-            if k_end > k_imu:
-                transport.publish(IMU, ImuBatchPayload(Header(IMU, 0, float(imu.t[k_end - 1])),
-                                                       imu.t[k_imu:k_end], imu.gyro[k_imu:k_end],
-                                                       imu.accel[k_imu:k_end]))
+        if imu is not None and n:
+            send_imu_until(float(seq.frame_times[n - 1]) + TRAILING_IMU_S)
         life.announce(FINISHED, sent)
         life.wait_drained(sent)
     except Exception as exc:
