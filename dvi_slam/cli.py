@@ -79,7 +79,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     net_d, train_d = load_config_file(args.config)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
-                             init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after)
+                             init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after,
+                             device=args.device)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
     if not args.no_plot:
@@ -108,7 +109,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         torch.manual_seed(0)
         model = DVINet().eval()
     clips = synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
-    res = evaluate_clips(model, clips, s)
+    res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
     res["dataset"] = args.dataset
     print(json.dumps(res) if args.json else "\n".join(f"{k:>22}: {v}" for k, v in res.items()))
@@ -265,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--imu", choices=["off", "fixed", "learned"], default="off",
                    help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")
+    c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     c.set_defaults(func=cmd_eval_clips)
 
     v = sub.add_parser("confidence", help="w^r / w^f maps per iteration and their mean against iteration")
@@ -284,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", default=None, help="checkpoint of the previous stage")
     t.add_argument("--seed", type=int, default=None, help="first training world seed")
     t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
+    t.add_argument("--device", default=None, help="auto (CUDA when present, the default), cpu or cuda[:k]")
     t.add_argument("--no-plot", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)

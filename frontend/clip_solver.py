@@ -112,7 +112,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         fweight = w_f[:, 0] if fm_mode == "learned" else torch.ones_like(w_f[:, 0])
         s = DbaSettings(settings.lm, settings.ep, settings.eta, scale)
         if use_imu:
-            w_pair = w_u[pair_edge] if imu_mode == "learned" else torch.ones(len(pair_edge), dtype=w_u.dtype)
+            w_pair = w_u[pair_edge] if imu_mode == "learned" else w_u.new_ones(len(pair_edge))
             terms = replace(imu, weight=w_pair.double())
             Gd, dd = G.double(), disps.double()
             vel, bias = vel.detach().double(), bias.detach().double()

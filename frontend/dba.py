@@ -205,6 +205,12 @@ class ImuTerms:
     bias_prior_sigma: torch.Tensor
     bias_prior_mean: torch.Tensor | None = None
 
+    def to(self, device) -> "ImuTerms":
+        """A copy with every tensor (and every preintegrated delta) on ``device``."""
+        return ImuTerms([d.to(device) for d in self.deltas], self.T_bc.to(device), self.gravity.to(device),
+                        self.weight.to(device), self.bias_prior_sigma.to(device),
+                        None if self.bias_prior_mean is None else self.bias_prior_mean.to(device))
+
 
 def _imu_linearisation(G, vel, bias, imu: ImuTerms, n_fixed: int):
     """IMU residuals r (15(N-1),), Jacobian J w.r.t. [free pose tangents | all (v, b)] and block information.
@@ -220,7 +226,7 @@ def _imu_linearisation(G, vel, bias, imu: ImuTerms, n_fixed: int):
 
     def residuals(delta: torch.Tensor) -> torch.Tensor:
         nf = N - n_fixed
-        xi = torch.cat([torch.zeros(n_fixed, 6, dtype=delta.dtype), delta[: 6 * nf].reshape(nf, 6)])
+        xi = torch.cat([delta.new_zeros(n_fixed, 6), delta[: 6 * nf].reshape(nf, 6)])
         vb = delta[6 * nf:].reshape(N, 9)
         T_wb = lie.inv(lie.se3_exp(xi) @ G0) @ T_cb
         v = v0 + vb[:, :3]
@@ -229,7 +235,7 @@ def _imu_linearisation(G, vel, bias, imu: ImuTerms, n_fixed: int):
                           for k, d in enumerate(imu.deltas)])
 
     dim = 6 * (N - n_fixed) + 9 * N
-    zero = torch.zeros(dim, dtype=torch.float64)
+    zero = G0.new_zeros(dim)
     with torch.no_grad():
         r = residuals(zero)
     J = torch.func.jacrev(residuals)(zero)
@@ -286,8 +292,8 @@ def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, 
     vfull = vfull + torch.stack(gi).sum(0)
     # weak bias prior: residual (b - mean) / sigma on every frame
     prior = (1.0 / imu.bias_prior_sigma.to(dt) ** 2).repeat(N)
-    mean = torch.zeros(6, dtype=dt) if imu.bias_prior_mean is None else imu.bias_prior_mean.to(dt)
-    idx_b = torch.cat([6 * nf + 9 * k + 3 + torch.arange(6) for k in range(N)])
+    mean = G.new_zeros(6) if imu.bias_prior_mean is None else imu.bias_prior_mean.to(dt)
+    idx_b = torch.cat([6 * nf + 9 * k + 3 + torch.arange(6, device=G.device) for k in range(N)])
     Hfull = Hfull + torch.zeros_like(Hfull).index_put((idx_b, idx_b), prior)
     vfull = vfull - torch.zeros_like(vfull).index_put((idx_b,), prior * (bias - mean).reshape(-1))
     # --- Schur complement over inverse depth, damped solve, back-substitution ---

@@ -94,11 +94,16 @@ def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> li
             for k in range(s.clips)]
 
 
-def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings) -> dict:
+def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
     """Mean pose / flow errors before and after ``s.iters`` iterations; flow EPE in full-res pixels."""
+    from .device import resolve_device
+
+    dev = resolve_device(device)
+    model = model.to(dev)
     pe0, pe1, fe0, fe1 = [], [], [], []
     with torch.no_grad():
         for c in clips:
+            c = c.to(dev)
             res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.fixed_poses, s.iters,
                            fm_mode=s.fm_mode, fm_base=s.fm_base, imu=c.imu, imu_mode=s.imu_mode, vel0=c.vel0)
             last = res.states[-1]
@@ -106,7 +111,7 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings) -> dict
             pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.fixed_poses)))
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
-                zero = coords_grid(h, w).expand_as(c.coords_gt)  # zero flow: every point stays put
+                zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
                 fe0.append(float(flow_epe(zero, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
                 fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
     out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "imu_mode": s.imu_mode,

@@ -43,6 +43,13 @@ class ImuDelta:
     J_va: torch.Tensor
     cov: torch.Tensor
 
+    def to(self, device) -> "ImuDelta":
+        """A copy with every tensor on ``device``."""
+        from dataclasses import fields, replace
+
+        return replace(self, **{f.name: getattr(self, f.name).to(device) for f in fields(self)
+                                if isinstance(getattr(self, f.name), torch.Tensor)})
+
 
 def _right_jacobian(phi: np.ndarray) -> np.ndarray:
     th = np.linalg.norm(phi)
@@ -165,4 +172,4 @@ def imu_residual(d: ImuDelta, T_wb_i: torch.Tensor, v_i: torch.Tensor, b_i: torc
 
 def imu_information(d: ImuDelta) -> torch.Tensor:
     """(15,15) information matrix of :func:`imu_residual` (preintegration block and bias random walk)."""
-    return torch.linalg.inv(d.cov + 1e-15 * torch.eye(15, dtype=DTYPE))
+    return torch.linalg.inv(d.cov + 1e-15 * torch.eye(15, dtype=DTYPE, device=d.cov.device))

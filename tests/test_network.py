@@ -136,3 +136,21 @@ def test_eval_clips_reports_errors_for_each_mode():
         out = evaluate_clips(m, synthetic_clips(s), s)
         assert out["clips"] == 1 and out["pose_err_init"] > 0 and np.isfinite(out["pose_err_final"])
         assert out["flow_epe_init"] > 0 and np.isfinite(out["flow_epe_final"])
+
+
+def test_device_selection_and_clip_placement():
+    from frontend.device import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA"):
+            resolve_device("cuda")
+    ct = synthetic_clip(5, 64, 48, 3, edge_radius=1, n_fixed=1, with_imu=True)
+    moved = ct.to("meta")  # every tensor, IMU deltas included, must follow the clip
+    tensors = [v for v in vars(moved).values() if isinstance(v, torch.Tensor)]
+    imu = moved.imu
+    tensors += [imu.T_bc, imu.gravity, imu.weight, imu.bias_prior_sigma]
+    tensors += [v for d in imu.deltas for v in vars(d).values() if isinstance(v, torch.Tensor)]
+    assert len(tensors) > 20 and all(t.device.type == "meta" for t in tensors)
+    assert ct.images.device.type == "cpu"  # the original is untouched

@@ -8,7 +8,8 @@ import pytest
 from dvi_common.data.euroc import EurocSequence
 from dvi_common.geometry import inv_T
 from dvi_common.synth.asl_writer import write_asl
-from dvi_common.synth.generator import SynthConfig, SyntheticWorld, random_clip
+from dvi_common.synth.generator import (CLIP_MEAN_FLOW_GRID_PX, MAX_CLIP_FRAME_STEP, SynthConfig, SyntheticWorld,
+                                       mean_flow_px, probe_points, random_clip)
 from dvi_common.synth.imu import GRAVITY_W
 from scipy.spatial.transform import Rotation
 
@@ -180,3 +181,39 @@ def test_random_clip_shapes_and_variety():
     assert not np.allclose(c1.images, c2.images)
     assert len(c1.imu) >= 6 * 10
     assert np.array_equal(random_clip(100, n_frames=7, width=96, height=64).images, c1.images)
+
+
+def test_mean_flow_of_a_pure_translation_is_exact():
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 31.5], [0, 0, 1]])
+    depth = np.full((64, 100), 2.0)
+    T_a = np.eye(4)
+    X_w = probe_points(depth, K, T_a)
+    T_b = np.eye(4)
+    T_b[0, 3] = 0.1  # camera moves 0.1 m right: every point at 2 m shifts 100 * 0.1 / 2 = 5 px left
+    assert mean_flow_px(X_w, K, T_a, T_b, 100, 64) == pytest.approx(5.0, rel=1e-9)
+    T_c = np.eye(4)
+    T_c[:3, :3] = np.diag([-1.0, 1.0, -1.0])  # turned around: nothing in front
+    assert mean_flow_px(X_w, K, T_a, T_c, 100, 64) == float("inf")
+
+
+def test_clip_frame_step_follows_the_flow_target():
+    """The picked spacing makes the mean consecutive flow reach the drawn target (grid pixels)."""
+    lo, hi = CLIP_MEAN_FLOW_GRID_PX
+    for seed in (3, 8, 11):
+        c = random_clip(seed, n_frames=7, width=160, height=96)
+        flows = []
+        for a in range(6):
+            X_w = probe_points(c.depths[a], c.K, c.T_wc[a])
+            flows.append(mean_flow_px(X_w, c.K, c.T_wc[a], c.T_wc[a + 1], 160, 96) / 8.0)
+        step = round((c.times[1] - c.times[0]) * 20.0)
+        assert 1 <= step <= MAX_CLIP_FRAME_STEP
+        # the step is chosen on frame-0 probe points, so check loosely against the per-frame depth
+        assert np.mean(flows) > 0.5 * lo or step == MAX_CLIP_FRAME_STEP
+        assert max(flows) < 3.0 * hi
+    def spacing(seed, flow):
+        c = random_clip(seed, n_frames=7, width=160, height=96, flow_range=(flow, flow))
+        return c.times[1] - c.times[0]
+
+    small = [spacing(s, 0.2) for s in (1, 8, 10)]
+    large = [spacing(s, 4.0) for s in (1, 8, 10)]
+    assert all(a <= b for a, b in zip(small, large)) and sum(small) < sum(large)

@@ -28,7 +28,14 @@ T_BODY_CAM0_OFFSET = np.array([0.05, 0.03, -0.02])  # camera lever arm in body (
 FLIGHT_RADIUS_M = 1.6
 IMAGE_NOISE_STD = 1.5  # grey levels, before quantisation
 START_TIME_NS = 1_000_000_000  # first timestamp, nonzero like a real recording
-MAX_CLIP_FRAME_STEP = {"slow": 3, "fast": 2}
+CLIP_MEAN_FLOW_GRID_PX = (1.0, 4.0)
+"""Range of the target mean optical flow between consecutive clip frames, in 1/8-grid pixels (DROID-SLAM
+samples training frames by flow in the same way): enough parallax to constrain the poses, small enough for
+the correlation lookup to find from a zero-motion start."""
+FLOW_GRID_STRIDE = 8  # full-resolution pixels per grid pixel of the network
+MAX_CLIP_FRAME_STEP = 12  # camera frames (20 Hz) between clip frames at most (0.6 s)
+FLOW_PROBE_STRIDE = 4  # every 4th pixel of the first frame's depth probes the flow of a candidate step
+FLOW_PAIR_MAX_FACTOR = 2.0  # no consecutive pair may move more than this times the target flow
 _STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
 
 
@@ -157,28 +164,91 @@ class Clip:
     accel_bias: np.ndarray
 
 
+def probe_points(depth: np.ndarray, K: np.ndarray, T_wc: np.ndarray, stride: int = FLOW_PROBE_STRIDE) -> np.ndarray:
+    """World points (3,M) behind every ``stride``-th pixel of a z-depth map (H,W) seen from ``T_wc``."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H:stride, 0:W:stride]
+    z = depth[v, u]
+    ok = np.isfinite(z) & (z > 0)
+    X_c = (np.linalg.inv(K) @ np.stack([u[ok], v[ok], np.ones(ok.sum())]).astype(float)) * z[ok]
+    return T_wc[:3, :3] @ X_c + T_wc[:3, 3:4]
+
+
+def mean_flow_px(X_w: np.ndarray, K: np.ndarray, T_wc_a: np.ndarray, T_wc_b: np.ndarray, width: int,
+                 height: int) -> float:
+    """Mean image motion (full-resolution pixels) from view a to view b of the world points (3,M) that view
+    a sees; inf when a sees none of them or b sees none in front (the views share nothing)."""
+    def project(T_wc):
+        X = T_wc[:3, :3].T @ (X_w - T_wc[:3, 3:4])
+        front = X[2] > 1e-3
+        x = (K @ (X / np.where(front, X[2], 1.0)))[:2]
+        return x, front
+
+    xa, fa = project(T_wc_a)
+    xb, fb = project(T_wc_b)
+    seen = fa & (xa[0] >= 0) & (xa[0] <= width - 1) & (xa[1] >= 0) & (xa[1] <= height - 1)
+    both = seen & fb
+    if not both.any():
+        return float("inf")
+    return float(np.hypot(*(xb[:, both] - xa[:, both])).mean())
+
+
+def pick_frame_step(X_w: np.ndarray, K: np.ndarray, T_wc: np.ndarray, n_frames: int, target_px: float,
+                    width: int, height: int) -> int:
+    """Smallest step (camera frames) whose mean consecutive-pair flow reaches ``target_px``, stopping short
+    of a step where some pair moves more than ``FLOW_PAIR_MAX_FACTOR`` x target (or the first pair loses the
+    scene).
+
+    Args:
+        X_w: (3,M) probe points from the first frame; T_wc: (S,4,4) camera poses at every camera frame from
+            the clip start, S > (n_frames-1) * max step.
+    """
+    max_step = (len(T_wc) - 1) // (n_frames - 1)
+    best = 1
+    for k in range(1, max_step + 1):
+        flows = np.array([mean_flow_px(X_w, K, T_wc[p * k], T_wc[(p + 1) * k], width, height)
+                          for p in range(n_frames - 1)])
+        # later views may look away from the first frame's points (inf): judge on the pairs that see them
+        seen = flows[np.isfinite(flows)]
+        if not np.isfinite(flows[0]) or seen.max() > FLOW_PAIR_MAX_FACTOR * target_px:
+            break
+        best = k
+        if seen.mean() >= target_px:
+            break
+    return best
+
+
 def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 128,
-                motion: str | None = None, frame_step: int | None = None, noisy_imu: bool = True) -> Clip:
+                motion: str | None = None, frame_step: int | None = None, noisy_imu: bool = True,
+                flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX) -> Clip:
     """Render an ``n_frames`` clip from a fresh random world (scene, textures, motion all from ``seed``).
 
     Args:
         seed: world seed; training draws a new one per step, evaluation uses held-out seeds.
         motion: ``slow`` / ``fast`` or None to draw one.
-        frame_step: camera frames (at 20 Hz) between clip frames, or None to draw 1..MAX_CLIP_FRAME_STEP.
+        frame_step: camera frames (at 20 Hz) between clip frames, or None to pick it by optical flow: a
+            target mean flow is drawn from ``flow_range`` (grid pixels) and the smallest step (up to
+            ``MAX_CLIP_FRAME_STEP``) whose first-pair flow reaches it is used.
     """
     rng = np.random.default_rng([seed, 7919])
     motion = motion or str(rng.choice(["slow", "fast"]))
-    # camera frames (20 Hz) between clip frames: large enough for parallax, small enough that the flow
-    # stays within what the correlation lookup can find from a zero-motion start
-    step = frame_step or int(rng.integers(1, MAX_CLIP_FRAME_STEP[motion] + 1))
-    cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * step / 20.0 + 0.5, motion=motion, width=width,
+    target_px = float(rng.uniform(*flow_range)) * FLOW_GRID_STRIDE
+    max_step = frame_step or MAX_CLIP_FRAME_STEP
+    cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * max_step / 20.0 + 0.5, motion=motion, width=width,
                       height=height, image_noise_std=float(rng.uniform(0.5, 3.0)),
                       texture_seed=int(rng.integers(0, 4)))
     world = SyntheticWorld(cfg)
     t_start = START_TIME_NS * 1e-9 + int(rng.integers(0, 8)) / cfg.camera_rate_hz
+    first_images, first_depth = world.render_frame(0, t_start)
+    K, T_bc = world.cameras[0].K, world.cameras[0].T_bc
+    step = frame_step
+    if step is None:
+        T_wc = world.body_pose(t_start + np.arange((n_frames - 1) * max_step + 1) / cfg.camera_rate_hz) @ T_bc
+        step = pick_frame_step(probe_points(first_depth, K, T_wc[0]), K, T_wc, n_frames, target_px, width,
+                               height)
     times = t_start + np.arange(n_frames) * step / cfg.camera_rate_hz
-    imgs, deps = [], []
-    for i, t in enumerate(times):
+    imgs, deps = [first_images[0].astype(np.float32) / 255.0], [first_depth]
+    for i, t in enumerate(times[1:], start=1):
         images, depth = world.render_frame(i, float(t))
         imgs.append(images[0].astype(np.float32) / 255.0)
         deps.append(depth)
@@ -186,6 +256,5 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
     imu, bg, ba = world.imu(noisy=noisy_imu)
     m = (imu.t >= times[0] - 1e-9) & (imu.t <= times[-1] + 1e-9)
     vel = world.trajectory.position(world.local_time(times), order=1)
-    T_bc = world.cameras[0].T_bc
-    return Clip(np.stack(imgs), np.stack(deps), T_wb @ T_bc, T_wb, T_bc, world.cameras[0].K, times, vel,
+    return Clip(np.stack(imgs), np.stack(deps), T_wb @ T_bc, T_wb, T_bc, K, times, vel,
                 ImuData(imu.t[m], imu.gyro[m], imu.accel[m]), bg[m], ba[m])

@@ -48,6 +48,16 @@ class ClipTensors:
     vel_gt: torch.Tensor | None = None
     vel0: torch.Tensor | None = None
 
+    def to(self, device) -> "ClipTensors":
+        """A copy with every tensor (IMU terms included) on ``device``."""
+        from dataclasses import fields, replace
+
+        moved = {f.name: getattr(self, f.name).to(device) for f in fields(self)
+                 if isinstance(getattr(self, f.name), torch.Tensor)}
+        if self.imu is not None:
+            moved["imu"] = self.imu.to(device)
+        return replace(self, **moved)
+
 
 def grid_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
     """(N,H,W) metres (0 = unknown) -> (N,H/8,W/8) mean inverse depth of valid pixels per cell."""

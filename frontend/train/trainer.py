@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from ..clip_solver import run_clip
+from ..device import resolve_device
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
 from .data import TRAIN_SEED_START, synthetic_clip
@@ -55,6 +56,7 @@ class TrainConfig:
     metric_after: int = 0  # stage 2: steps before L_metric switches on
     fm_base: float = 1.0
     init_from: str = ""  # checkpoint of the previous stage
+    device: str = "auto"  # auto | cpu | cuda[:k]
     losses: LossWeights = field(default_factory=LossWeights)
 
 
@@ -140,10 +142,12 @@ class Trainer:
         elif train_cfg.stage > 1 and not train_cfg.init_from:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
         self.net_cfg = net_cfg
+        self.device = resolve_device(train_cfg.device)
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
             self.model.load_state_dict(prev["model"])
+        self.model.to(self.device)
         params = set_trainable(self.model, train_cfg.stage)
         self.opt = torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
         # the learning rate is a pure function of the step (warm-up, then linear decay to zero at
@@ -187,7 +191,7 @@ class Trainer:
         vi = c.stage == 3
         n_fixed = 1 if vi else c.n_fixed
         clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, n_fixed,
-                              with_imu=vi)
+                              with_imu=vi).to(self.device)
         self.model.train()
         res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
