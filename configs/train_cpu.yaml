@@ -13,7 +13,7 @@ train:
   height: 96
   frames: 7
   iters: 15
-  edge_radius: 1
+  edge_radius: 2  # DROID's training graph; radius 1 leaves a weak chain (pose error 3x larger for the same flow noise)
   lr: 1.0e-4  # batch of one clip: a lower rate than DROID's 2.5e-4 (batch 4); 2.5e-4 diverged here
   steps: 20000
   checkpoint_every: 25

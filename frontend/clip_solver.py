@@ -98,6 +98,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     h, w = disps0.shape[-2:]
     coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
     net, inp = enc.net0[ii], enc.inp[ii]
+    static = model.update.static_terms(inp)  # the context's share of the GRU, computed once per clip
     G, disps = G0, disps0
     out = []
     for it in range(iters):
@@ -105,7 +106,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net, delta, w_r, w_f, w_u = model.update(net, inp, corr, flow)
+        net, delta, w_r, w_f, w_u = model.update(net, inp, corr, flow, static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         weight = w_r.permute(0, 2, 3, 1)
         scale = fm_scale_for(fm_mode, it, iters, fm_base)

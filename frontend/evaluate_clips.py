@@ -30,7 +30,7 @@ class ClipEvalSettings:
     iters: int = 15
     width: int = 160
     height: int = 96
-    edge_radius: int = 1
+    edge_radius: int = 2
     n_fixed: int = 2
     frame_step: int = DEFAULT_FRAME_STEP
     fm_mode: str = "off"

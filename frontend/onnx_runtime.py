@@ -88,7 +88,22 @@ class OnnxDVINet:
     def correlation(self, enc: Encoded, ii: torch.Tensor, jj: torch.Tensor) -> CorrPyramid:
         return CorrPyramid(enc.fmap[ii], enc.fmap[jj], self.cfg.corr_levels, self.cfg.corr_radius)
 
-    def update(self, net, inp, corr, flow):
+    @property
+    def update(self) -> "_OrtUpdate":
+        return _OrtUpdate(self._upd)
+
+
+class _OrtUpdate:
+    """The update operator's call interface over an onnxruntime session (the exported graph takes the whole
+    input, so there are no precomputed static terms)."""
+
+    def __init__(self, session):
+        self._session = session
+
+    def static_terms(self, inp: torch.Tensor) -> None:
+        return None
+
+    def __call__(self, net, inp, corr, flow, static=None):
         feeds = {k: v.detach().cpu().numpy().astype(np.float32)
                  for k, v in (("net", net), ("inp", inp), ("corr", corr), ("flow", flow))}
-        return tuple(torch.from_numpy(o) for o in self._upd.run(None, feeds))
+        return tuple(torch.from_numpy(o) for o in self._session.run(None, feeds))

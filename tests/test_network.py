@@ -154,3 +154,17 @@ def test_device_selection_and_clip_placement():
     tensors += [v for d in imu.deltas for v in vars(d).values() if isinstance(v, torch.Tensor)]
     assert len(tensors) > 20 and all(t.device.type == "meta" for t in tensors)
     assert ct.images.device.type == "cpu"  # the original is untouched
+
+
+def test_static_context_terms_give_the_same_update():
+    torch.manual_seed(0)
+    upd = DVINet(TINY).update
+    E, h, w = 3, 6, 8
+    net = torch.randn(E, TINY.hidden, h, w)
+    inp = torch.randn(E, TINY.cdim, h, w)
+    corr = torch.randn(E, TINY.corr_channels, h, w)
+    flow = torch.randn(E, 2, h, w)
+    full = upd(net, inp, corr, flow)
+    fast = upd(net, inp, corr, flow, upd.static_terms(inp))
+    for a, b in zip(full, fast):
+        assert torch.allclose(a, b, atol=1e-5)

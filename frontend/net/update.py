@@ -11,7 +11,12 @@ IMU_WEIGHT_MAX = 2.0  # w^u in (0, 2): the network may down- or up-weight the pr
 
 
 class ConvGRU(nn.Module):
-    """h' = (1-z) h + z tanh(W_q [r h, x]) with 3x3 convolutions."""
+    """h' = (1-z) h + z tanh(W_q [r h, x]) with 3x3 convolutions.
+
+    When part of the input is the same at every iteration (the context features), its share of the three
+    convolutions can be computed once (:meth:`static_terms`) and passed to :meth:`forward`: the same
+    parameters and the same result, with about a third less convolution work per iteration.
+    """
 
     def __init__(self, hidden: int, cin: int):
         super().__init__()
@@ -19,11 +24,27 @@ class ConvGRU(nn.Module):
         self.convr = nn.Conv2d(hidden + cin, hidden, 3, padding=1)
         self.convq = nn.Conv2d(hidden + cin, hidden, 3, padding=1)
 
-    def forward(self, h: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def static_terms(self, x_static: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Contributions (with the biases) of the last ``C`` input channels ``x_static`` (E,C,h,w) to z, r, q."""
+        c = x_static.shape[1]
+        return tuple(F.conv2d(x_static, conv.weight[:, -c:], conv.bias, padding=1)
+                     for conv in (self.convz, self.convr, self.convq))
+
+    def forward(self, h: torch.Tensor, x: torch.Tensor, static: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """``x`` is the whole input, or (with ``static`` from :meth:`static_terms`) the input without the
+        static channels."""
+        if static is None:
+            hx = torch.cat([h, x], 1)
+            z = torch.sigmoid(self.convz(hx))
+            r = torch.sigmoid(self.convr(hx))
+            q = torch.tanh(self.convq(torch.cat([r * h, x], 1)))
+            return (1 - z) * h + z * q
+        k = h.shape[1] + x.shape[1]
+        sz, sr, sq = static
         hx = torch.cat([h, x], 1)
-        z = torch.sigmoid(self.convz(hx))
-        r = torch.sigmoid(self.convr(hx))
-        q = torch.tanh(self.convq(torch.cat([r * h, x], 1)))
+        z = torch.sigmoid(F.conv2d(hx, self.convz.weight[:, :k], padding=1) + sz)
+        r = torch.sigmoid(F.conv2d(hx, self.convr.weight[:, :k], padding=1) + sr)
+        q = torch.tanh(F.conv2d(torch.cat([r * h, x], 1), self.convq.weight[:, :k], padding=1) + sq)
         return (1 - z) * h + z * q
 
 
@@ -52,9 +73,18 @@ class UpdateOperator(nn.Module):
         self.w_f = _head(hidden, 1)
         self.w_u = nn.Conv2d(hidden, 1, 1)
 
-    def forward(self, net, inp, corr, flow):
-        x = torch.cat([self.corr_enc(corr), self.flow_enc(flow), inp], 1)
-        net = self.gru(net, x)
+    def static_terms(self, inp: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The context's share of the GRU convolutions, the same at every iteration (pass to forward)."""
+        return self.gru.static_terms(inp)
+
+    def forward(self, net, inp, corr, flow, static: tuple[torch.Tensor, ...] | None = None):
+        """One iteration; ``static`` (from :meth:`static_terms` of this ``inp``) skips recomputing the
+        context's share of the GRU."""
+        motion = [self.corr_enc(corr), self.flow_enc(flow)]
+        if static is None:
+            net = self.gru(net, torch.cat(motion + [inp], 1))
+        else:
+            net = self.gru(net, torch.cat(motion, 1), static)
         delta = self.delta(net)
         w_r = torch.sigmoid(self.w_r(net))
         w_f = torch.sigmoid(self.w_f(net))

@@ -48,7 +48,7 @@ class TrainConfig:
     height: int = 96
     frames: int = 7
     iters: int = 15
-    edge_radius: int = 1
+    edge_radius: int = 2
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
