@@ -217,3 +217,17 @@ def test_clip_frame_step_follows_the_flow_target():
     small = [spacing(s, 0.2) for s in (1, 8, 10)]
     large = [spacing(s, 4.0) for s in (1, 8, 10)]
     assert all(a <= b for a, b in zip(small, large)) and sum(small) < sum(large)
+
+
+def test_blur_and_exposure_jitter():
+    def frames(**kw):
+        w = SyntheticWorld(SynthConfig(seed=4, duration=1.0, width=96, height=64, image_noise_std=0.0, **kw))
+        return [w.render_frame(i, 1.0 + 0.05 * 3)[0][0].astype(float) for i in (0, 1)]  # same view twice
+
+    sharp, sharp2 = frames()
+    blurred, _ = frames(blur_sigma=1.5)
+    grad = lambda im: np.abs(np.diff(im, axis=1)).mean()  # noqa: E731
+    assert grad(blurred) < 0.8 * grad(sharp)
+    assert np.array_equal(sharp, sharp2)  # no jitter: the same view renders identically
+    a, b = frames(exposure_jitter=0.1)
+    assert abs(a.mean() / b.mean() - 1.0) > 1e-3  # a per-frame gain changed the brightness

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from ..data.types import EUROC_IMU_NOISE, ImuData, ImuNoise, PinholeCamera
@@ -35,6 +36,10 @@ the correlation lookup to find from a zero-motion start."""
 FLOW_GRID_STRIDE = 8  # full-resolution pixels per grid pixel of the network
 MAX_CLIP_FRAME_STEP = 12  # camera frames (20 Hz) between clip frames at most (0.6 s)
 FLOW_PROBE_STRIDE = 4  # every 4th pixel of the first frame's depth probes the flow of a candidate step
+CLIP_BLUR_PROB = 0.5  # share of training clips with blurred images
+CLIP_BLUR_SIGMA_MAX = 1.2  # pixels at the clip resolution
+CLIP_EXPOSURE_JITTER_MAX = 0.08
+EXPOSURE_STREAM = 1_000  # spawn key of the per-frame gain stream (camera streams use 0, 1)
 FLOW_PAIR_MAX_FACTOR = 2.0  # no consecutive pair may move more than this times the target flow
 _STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
 
@@ -54,6 +59,8 @@ class SynthConfig:
     imu_noise: ImuNoise | None = field(default_factory=lambda: EUROC_IMU_NOISE)
     image_noise_std: float = IMAGE_NOISE_STD
     texture_seed: int = 0
+    blur_sigma: float = 0.0  # Gaussian blur (pixels) of the radiance before sensor noise (optics, motion)
+    exposure_jitter: float = 0.0  # std of a per-frame relative gain (auto-exposure flicker)
 
 
 def _streams(seed: int) -> dict[str, np.random.SeedSequence]:
@@ -128,12 +135,20 @@ class SyntheticWorld:
 
     def render_frame(self, index: int, t: float) -> tuple[list[np.ndarray], np.ndarray]:
         """Grey uint8 images for every camera and cam0's z-depth (metres) for frame ``index``."""
+        c = self.config
         images, depth0 = [], None
+        gain = 1.0
+        if c.exposure_jitter > 0:  # one gain per frame, shared by the rig's cameras
+            frame_rng = np.random.default_rng(np.random.SeedSequence(
+                self._image_seed.entropy, spawn_key=self._image_seed.spawn_key + (index, EXPOSURE_STREAM)))
+            gain = max(0.0, 1.0 + c.exposure_jitter * frame_rng.standard_normal())
         for k in range(len(self.cameras)):
             rad, depth = self.render_view(t, k)
+            if c.blur_sigma > 0:
+                rad = cv2.GaussianBlur(rad, (0, 0), c.blur_sigma)
             rng = np.random.default_rng(np.random.SeedSequence(
                 self._image_seed.entropy, spawn_key=self._image_seed.spawn_key + (index, k)))
-            img = rad * 255.0 + rng.normal(0.0, self.config.image_noise_std, rad.shape)
+            img = rad * (255.0 * gain) + rng.normal(0.0, c.image_noise_std, rad.shape)
             images.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
             if k == 0:
                 depth0 = depth
@@ -234,9 +249,11 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
     motion = motion or str(rng.choice(["slow", "fast"]))
     target_px = float(rng.uniform(*flow_range)) * FLOW_GRID_STRIDE
     max_step = frame_step or MAX_CLIP_FRAME_STEP
+    noise_std, texture_seed = float(rng.uniform(0.5, 3.0)), int(rng.integers(0, 4))
+    blur = float(rng.uniform(0.0, CLIP_BLUR_SIGMA_MAX)) if rng.random() < CLIP_BLUR_PROB else 0.0
     cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * max_step / 20.0 + 0.5, motion=motion, width=width,
-                      height=height, image_noise_std=float(rng.uniform(0.5, 3.0)),
-                      texture_seed=int(rng.integers(0, 4)))
+                      height=height, image_noise_std=noise_std, texture_seed=texture_seed, blur_sigma=blur,
+                      exposure_jitter=float(rng.uniform(0.0, CLIP_EXPOSURE_JITTER_MAX)))
     world = SyntheticWorld(cfg)
     t_start = START_TIME_NS * 1e-9 + int(rng.integers(0, 8)) / cfg.camera_rate_hz
     first_images, first_depth = world.render_frame(0, t_start)
