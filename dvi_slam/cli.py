@@ -80,7 +80,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     net_d, train_d = load_config_file(args.config)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
                              init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after,
-                             device=args.device)
+                             device=args.device, data=args.data)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
     if not args.no_plot:
@@ -108,6 +108,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     else:
         torch.manual_seed(0)
         model = DVINet().eval()
+    if args.edge_radius is not None:
+        s.edge_radius = args.edge_radius
     clips = synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
@@ -267,6 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
+    c.add_argument("--edge-radius", type=int, default=None,
+                   help="clip graph: edges between frames at most this far apart (default: as trained)")
     c.set_defaults(func=cmd_eval_clips)
 
     v = sub.add_parser("confidence", help="w^r / w^f maps per iteration and their mean against iteration")
@@ -287,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=None, help="first training world seed")
     t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
     t.add_argument("--device", default=None, help="auto (CUDA when present, the default), cpu or cuda[:k]")
+    t.add_argument("--data", default=None,
+                   help="'synthetic' (default: our generator) or a dataset folder with ground-truth poses and "
+                        "depth (TartanAir, TUM RGB-D, our ASL output), or a folder of such folders")
     t.add_argument("--no-plot", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)

@@ -53,39 +53,50 @@ def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
     from dvi_common.errors import DataError
 
     seq = open_sequence(path, stereo=False, resolution=(s.width, s.height))
-    gt = seq.ground_truth
-    if gt is None:
-        raise DataError("clip evaluation needs ground-truth poses", path)
+    ok = frames_with_ground_truth(seq, path)
     span = (s.frames - 1) * s.frame_step
-    ok = np.nonzero((seq.frame_times >= gt.t[0]) & (seq.frame_times <= gt.t[-1]))[0]
     if len(ok) <= span:
         raise DataError(f"only {len(ok)} frames inside the ground-truth time range; a clip needs {span + 1}", path)
     starts = np.linspace(ok[0], ok[-1] - span, min(s.clips, len(ok) - span)).astype(int)
-    cam = seq.camera
-    out = []
-    for st in starts:
-        idx = st + np.arange(s.frames) * s.frame_step
-        frames = [seq.frame(int(i)) for i in idx]
-        imgs = np.stack([f.images[cam.name] for f in frames]).astype(np.float32) / 255.0
-        T_wb = interpolate_poses(seq.frame_times[idx], gt.t, gt.T)
-        depth = None if any(f.depth is None for f in frames) else np.stack([f.depth for f in frames])
-        T_wc = T_wb @ cam.T_bc
-        ct = make_clip_tensors(imgs, T_wc, cam.K, depth, s.fixed_poses, s.edge_radius)
-        if s.with_imu:
-            if seq.imu is None or seq.imu_noise is None:
-                raise DataError("visual-inertial clip evaluation needs IMU data and noise parameters", path)
-            vel = None
-            if gt.velocity is not None:
-                vel = np.stack([np.interp(seq.frame_times[idx], gt.t, gt.velocity[:, a]) for a in range(3)], -1)
-            else:  # finite differences of the ground-truth positions
-                dt = 0.01
-                p1 = interpolate_poses(np.clip(seq.frame_times[idx] + dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
-                p0 = interpolate_poses(np.clip(seq.frame_times[idx] - dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
-                vel = (p1 - p0) / (2 * dt)
-            add_imu_terms(ct, seq.frame_times[idx], T_wc[0], cam.T_bc, seq.imu, seq.imu_noise, vel,
-                          np.array([0.0, 0.0, -GRAVITY_MAGNITUDE]))
-        out.append(ct)
-    return out
+    return [sequence_clip(seq, st + np.arange(s.frames) * s.frame_step, s.fixed_poses, s.edge_radius, s.with_imu,
+                          path) for st in starts]
+
+
+def frames_with_ground_truth(seq, path) -> np.ndarray:
+    """Indices of the frames inside the ground-truth time range (DataError without ground truth)."""
+    from dvi_common.errors import DataError
+
+    gt = seq.ground_truth
+    if gt is None:
+        raise DataError("clips need ground-truth poses", path)
+    return np.nonzero((seq.frame_times >= gt.t[0]) & (seq.frame_times <= gt.t[-1]))[0]
+
+
+def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu: bool, path) -> ClipTensors:
+    """The clip of frames ``idx`` of an open sequence (first camera): images, GT poses, depth when the
+    dataset has it, and preintegrated IMU terms when ``with_imu``."""
+    from dvi_common.errors import DataError
+
+    gt, cam = seq.ground_truth, seq.camera
+    frames = [seq.frame(int(i)) for i in idx]
+    imgs = np.stack([f.images[cam.name] for f in frames]).astype(np.float32) / 255.0
+    T_wb = interpolate_poses(seq.frame_times[idx], gt.t, gt.T)
+    depth = None if any(f.depth is None for f in frames) else np.stack([f.depth for f in frames])
+    T_wc = T_wb @ cam.T_bc
+    ct = make_clip_tensors(imgs, T_wc, cam.K, depth, n_fixed, edge_radius)
+    if with_imu:
+        if seq.imu is None or seq.imu_noise is None:
+            raise DataError("visual-inertial clips need IMU data and noise parameters", path)
+        if gt.velocity is not None:
+            vel = np.stack([np.interp(seq.frame_times[idx], gt.t, gt.velocity[:, a]) for a in range(3)], -1)
+        else:  # central differences of the ground-truth positions
+            dt = 0.01
+            p1 = interpolate_poses(np.clip(seq.frame_times[idx] + dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
+            p0 = interpolate_poses(np.clip(seq.frame_times[idx] - dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
+            vel = (p1 - p0) / (2 * dt)
+        add_imu_terms(ct, seq.frame_times[idx], T_wc[0], cam.T_bc, seq.imu, seq.imu_noise, vel,
+                      np.array([0.0, 0.0, -GRAVITY_MAGNITUDE]))
+    return ct
 
 
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:

@@ -57,6 +57,7 @@ class TrainConfig:
     fm_base: float = 1.0
     init_from: str = ""  # checkpoint of the previous stage
     device: str = "auto"  # auto | cpu | cuda[:k]
+    data: str = "synthetic"  # or a dataset folder with poses and depth (TartanAir, TUM RGB-D, ...), or a folder of them
     losses: LossWeights = field(default_factory=LossWeights)
 
 
@@ -134,7 +135,7 @@ class Trainer:
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
-            for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed"):
+            for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data"):
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -143,6 +144,12 @@ class Trainer:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
         self.net_cfg = net_cfg
         self.device = resolve_device(train_cfg.device)
+        self.sampler = None
+        if train_cfg.data != "synthetic":
+            from .dataset_source import DatasetClipSampler
+
+            self.sampler = DatasetClipSampler(train_cfg.data, train_cfg.width, train_cfg.height, train_cfg.frames,
+                                              train_cfg.edge_radius)
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
@@ -190,8 +197,12 @@ class Trainer:
         c = self.cfg
         vi = c.stage == 3
         n_fixed = 1 if vi else c.n_fixed
-        clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, n_fixed,
-                              with_imu=vi).to(self.device)
+        if self.sampler is not None:
+            clip = self.sampler.clip(c.base_seed + self.step, n_fixed, with_imu=vi)
+        else:
+            clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, n_fixed,
+                                  with_imu=vi)
+        clip = clip.to(self.device)
         self.model.train()
         res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
