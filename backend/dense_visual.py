@@ -45,6 +45,12 @@ class EdgeData:
     fweights: np.ndarray | None = None
 
 
+def grid_intrinsics(K: np.ndarray) -> np.ndarray:
+    """(4,) grid intrinsics (fx, fy, cx, cy) of the 1/8 grid for full-resolution K (3,3) (pixel centres)."""
+    s = GRID_STRIDE
+    return np.array([K[0, 0] / s, K[1, 1] / s, (K[0, 2] + 0.5) / s - 0.5, (K[1, 2] + 0.5) / s - 0.5])
+
+
 def _grid(h: int, w: int) -> np.ndarray:
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     return np.stack([u, v], -1)

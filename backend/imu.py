@@ -73,6 +73,21 @@ def preintegration_params(noise: ImuNoise, gravity: float = GRAVITY_MAGNITUDE) -
     return p
 
 
+def weighted_params(p: gtsam.PreintegrationCombinedParams, weight: float) -> gtsam.PreintegrationCombinedParams:
+    """A copy of ``p`` whose noise covariances are divided by ``weight`` (> 0): the preintegrated covariance
+    scales by 1/weight, so a factor built from it carries ``weight`` x the information (the learned IMU
+    confidence w^u)."""
+    if not weight > 0:
+        raise ValueError(f"IMU weight must be positive, got {weight}")
+    q = _copy_params(p)
+    q.setGyroscopeCovariance(p.getGyroscopeCovariance() / weight)
+    q.setAccelerometerCovariance(p.getAccelerometerCovariance() / weight)
+    q.setIntegrationCovariance(p.getIntegrationCovariance() / weight)
+    q.setBiasOmegaCovariance(p.getBiasOmegaCovariance() / weight)
+    q.setBiasAccCovariance(p.getBiasAccCovariance() / weight)
+    return q
+
+
 def make_bias(gyro_bias=None, accel_bias=None) -> gtsam.imuBias.ConstantBias:
     """``ConstantBias`` from (3,) gyro (rad/s) and accel (m/s^2) biases; None is zero."""
     bg = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=float)

@@ -239,6 +239,7 @@ class LmWindow(_WindowBase):
         self._values = gtsam.Values()
         self._params = gtsam.LevenbergMarquardtParams()
         self._params.setMaxIterations(options.lm_iterations)
+        self.retired_poses: dict[int, np.ndarray] = {}  # keyframe -> (4,4) X(k) estimate when marginalised
 
     def update(self, k: int, values: gtsam.Values, factors: dict[int, gtsam.NonlinearFactor],
                remove: list[int]) -> tuple[gtsam.Values, list[int]]:
@@ -287,6 +288,8 @@ class LmWindow(_WindowBase):
             if g is not None and len(g.keys()) > 0:
                 keep.append(gtsam.LinearContainerFactor(g, self._values))
         self._marginals = keep
+        if self._values.exists(X(j)):
+            self.retired_poses[j] = self._values.atPose3(X(j)).matrix()
         for key in mk:
             if self._values.exists(key):
                 self._values.erase(key)

@@ -1,0 +1,269 @@
+"""DVI backend core: keyframe states, dense visual factors and CombinedImuFactors in a sliding window.
+
+No transport here (the node wraps it): the frontend's factor packets (targets, w^r, w^f, w^u per edge)
+come in through :meth:`DenseVioBackend.apply_packet`, which re-linearises one dense visual factor per
+source keyframe at the current estimate (:mod:`backend.dense_factor`), re-weights the IMU factors by
+w^u, solves the window (Levenberg-Marquardt, :class:`backend.window_solvers.LmWindow`), back-substitutes
+the inverse depths and returns the new state for the frontend's next iteration.
+
+Keys: keyframe number n (0, 1, 2, ... in arrival order) -> X(n), V(n), B(n); frame indices map to n.
+Marginalisation: when a keyframe leaves the window, every factor touching it (the dense factors of the
+sources with an edge into it included) becomes a linear prior on the remaining states. Those sources
+are then *frozen* (their depths stop changing and their later edges are ignored): re-adding their
+re-linearised factor would count the same measurements twice.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from dvi_common.data.types import ImuNoise, PinholeCamera, Trajectory
+from dvi_common.errors import DataError
+from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
+
+from .dense_factor import DenseVisualFactor
+from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_source
+from .imu import imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
+from .imu_buffer import ImuBuffer
+from .window_solvers import LmWindow, SolverOptions
+
+log = logging.getLogger(__name__)
+
+VIS_HANDLE = 1 << 40
+"""Window handle of the dense visual factor of keyframe n is VIS_HANDLE + n; IMU factors use the number
+of their first keyframe, priors are negative."""
+PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
+IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
+
+
+@dataclass
+class DenseVioConfig:
+    """Window and priors of the dense VIO.
+
+    Attributes:
+        window: keyframes kept; lm_iterations: LM iterations per packet.
+        fm_scale: global feature-metric weight (0 disables the factor even when w^f is sent).
+        first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
+        first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
+        gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases (around zero).
+    """
+
+    window: int = 8
+    lm_iterations: int = 3
+    fm_scale: float = 1.0
+    first_pose_sigma: tuple[float, float] = (1e-3, 1e-3)
+    first_velocity_sigma: float = 0.1
+    gyro_bias_sigma: float = 0.01
+    accel_bias_sigma: float = 0.1
+    depth_damping: float = DEPTH_DAMPING
+
+
+@dataclass
+class _Keyframe:
+    n: int
+    frame: int
+    t: float
+    disp: np.ndarray
+    appearance: np.ndarray | None = None
+    frozen: bool = False
+    imu_weight: float = 1.0  # w^u of the IMU factor from the previous keyframe to this one
+
+
+class DenseVioBackend:
+    """Dense visual-inertial sliding window for a monocular camera and an IMU.
+
+    Args:
+        camera: the network-resolution camera (K of the full-resolution images the frontend sees, T_bc).
+        imu_noise: continuous-time IMU noise; imu_rate_hz: nominal IMU rate (gap detection).
+    """
+
+    def __init__(self, camera: PinholeCamera, imu_noise: ImuNoise, imu_rate_hz: float,
+                 config: DenseVioConfig | None = None):
+        self.cfg = config or DenseVioConfig()
+        self.camera = camera
+        self.T_bc = camera.T_bc
+        self.intr = grid_intrinsics(camera.K)
+        self.params = preintegration_params(imu_noise)
+        self.imu = ImuBuffer(imu_rate_hz)
+        self.window = LmWindow(SolverOptions(window=self.cfg.window, lm_iterations=self.cfg.lm_iterations))
+        self.values = gtsam.Values()
+        self.active: dict[int, _Keyframe] = {}  # by keyframe number n
+        self.by_frame: dict[int, int] = {}  # frame index -> n (window keyframes)
+        self.done: list[tuple[float, np.ndarray]] = []  # (t, T_wb) of marginalised keyframes
+        self._count = 0
+        self.packets = 0
+
+    # ---------------------------------------------------------------------------------------- inputs
+    def add_imu(self, t: float, gyro, accel) -> bool:
+        """Buffer one IMU sample (body frame); False if it was out of order (dropped, logged)."""
+        g, a = np.asarray(gyro, float), np.asarray(accel, float)
+        if not (np.isfinite(t) and np.all(np.isfinite(g)) and np.all(np.isfinite(a))):
+            log.warning("non-finite IMU sample at t=%s dropped", t)
+            return False
+        return self.imu.add(float(t), g, a)
+
+    def add_keyframe(self, frame: int, t: float, disp: np.ndarray, appearance: np.ndarray | None = None,
+                     T_wb: np.ndarray | None = None, velocity: np.ndarray | None = None) -> int:
+        """Open keyframe ``frame`` at time ``t`` with initial inverse depth ``disp`` (h,w).
+
+        The first keyframe needs ``T_wb`` (gravity-aligned, the gauge) and takes ``velocity`` (default 0);
+        later ones are predicted by IMU preintegration from the previous keyframe unless given.
+        Returns the keyframe number.
+        """
+        disp = np.asarray(disp, dtype=float)
+        if disp.ndim != 2 or not np.all(np.isfinite(disp)) or np.any(disp <= 0):
+            raise DataError(f"keyframe {frame}: inverse depth must be a finite positive (h,w) map")
+        if frame in self.by_frame or (self.active and t <= self._latest().t):
+            raise DataError(f"keyframe {frame} at t={t:.6f} is not after the previous keyframe")
+        n = self._count
+        values = gtsam.Values()
+        factors: dict[int, gtsam.NonlinearFactor] = {}
+        if not self.active:
+            if T_wb is None:
+                raise ValueError("the first keyframe needs its pose T_wb (gravity-aligned world)")
+            v0 = np.zeros(3) if velocity is None else np.asarray(velocity, float)
+            values.insert(X(n), gtsam.Pose3(T_wb))
+            values.insert(V(n), v0)
+            values.insert(B(n), make_bias())
+            rs, ts = self.cfg.first_pose_sigma
+            factors[PRIOR_POSE] = gtsam.PriorFactorPose3(X(n), gtsam.Pose3(T_wb), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([rs] * 3 + [ts] * 3)))
+            factors[PRIOR_VEL] = gtsam.PriorFactorVector(V(n), v0, gtsam.noiseModel.Isotropic.Sigma(
+                3, self.cfg.first_velocity_sigma))
+            factors[PRIOR_BIAS] = gtsam.PriorFactorConstantBias(B(n), make_bias(), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([self.cfg.accel_bias_sigma] * 3 + [self.cfg.gyro_bias_sigma] * 3)))
+        else:
+            prev = self._latest()
+            pim = self._preintegrate(prev, t, 1.0)
+            bias = self.values.atConstantBias(B(prev.n))
+            pred = pim.predict(make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n))),
+                               bias)
+            values.insert(X(n), gtsam.Pose3(T_wb) if T_wb is not None else pred.pose())
+            values.insert(V(n), np.asarray(velocity, float) if velocity is not None else pred.velocity())
+            values.insert(B(n), bias)
+            factors[prev.n] = imu_factor(prev.n, n, pim)
+        self._count += 1
+        self.active[n] = _Keyframe(n, frame, float(t), disp.copy(),
+                                   None if appearance is None else np.asarray(appearance, np.float64))
+        self.by_frame[frame] = n
+        self._solve(n, values, factors, [])
+        return n
+
+    def apply_packet(self, packet: DenseFactorPacketPayload) -> StatePayload:
+        """One backend iteration on the frontend's network output; returns the updated window state."""
+        ii, jj = np.asarray(packet.ii), np.asarray(packet.jj)
+        E = len(ii)
+        h, w = self._grid_shape()
+        if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
+            raise DataError(f"factor packet: targets/weights must be ({E},{h},{w},2), got "
+                            f"{packet.target.shape} / {packet.weight.shape}")
+        for arr in (packet.target, packet.weight):
+            if not np.all(np.isfinite(arr)):
+                raise DataError("factor packet: non-finite targets or weights")
+        fw = packet.feature_weight
+        if fw is not None:
+            fw = np.asarray(fw).reshape(E, h, w)
+        for frame, app in packet.appearance.items():
+            if frame in self.by_frame:
+                self.active[self.by_frame[frame]].appearance = np.asarray(app, np.float64)
+        self.packets += 1
+        edges: dict[int, list[int]] = {}
+        for e, (fi, fj) in enumerate(zip(ii.tolist(), jj.tolist())):
+            ni, nj = self.by_frame.get(fi), self.by_frame.get(fj)
+            if ni is None or nj is None or self.active[ni].frozen:
+                continue  # outside the window, or its information already lives in the marginal prior
+            edges.setdefault(ni, []).append(e)
+        T_cw = {n: np.linalg.inv(self.values.atPose3(X(n)).matrix() @ self.T_bc) for n in self.active}
+        T_wb = {n: self.values.atPose3(X(n)).matrix() for n in self.active}
+        feats = {n: kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
+        factors, remove, dense = {}, [], {}
+        for n, es in edges.items():
+            kf = self.active[n]
+            targets = [self.by_frame[int(jj[e])] for e in es]
+            use_fm = fw is not None and self.cfg.fm_scale > 0 and n in feats and all(j in feats for j in targets)
+            data = EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float),
+                            fw[es].astype(float) if use_fm else None)
+            red = reduce_source(n, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
+                                self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping)
+            f = DenseVisualFactor(red, T_wb, self.T_bc)
+            gf = f.factor()
+            if gf is None:
+                remove.append(VIS_HANDLE + n)
+                continue
+            factors[VIS_HANDLE + n] = gf
+            dense[n] = f
+        if packet.imu_weight is not None:
+            factors.update(self._reweighted_imu(ii, jj, np.asarray(packet.imu_weight, float)))
+        self._solve(self._latest().n, gtsam.Values(), factors, remove)
+        for n, f in dense.items():
+            if n in self.active:
+                self.active[n].disp = f.depth_update(self.values, self.active[n].disp)
+        return self.state(packet.header.stamp)
+
+    # ---------------------------------------------------------------------------------------- outputs
+    def state(self, stamp: float = 0.0) -> StatePayload:
+        """The window's keyframes (oldest first) with poses, velocities, biases and inverse depths."""
+        kfs = [self.active[n] for n in sorted(self.active)]
+        biases = [self.values.atConstantBias(B(k.n)) for k in kfs]
+        return StatePayload(
+            Header("state", self.packets, stamp), np.array([k.frame for k in kfs], np.int64),
+            np.array([k.t for k in kfs]), np.stack([self.values.atPose3(X(k.n)).matrix() for k in kfs]),
+            np.stack([self.values.atVector(V(k.n)) for k in kfs]), np.stack([b.gyroscope() for b in biases]),
+            np.stack([b.accelerometer() for b in biases]), {k.frame: k.disp.astype(np.float32) for k in kfs})
+
+    def frozen_frames(self) -> list[int]:
+        """Frame indices of window keyframes whose edges are no longer used (see module notes)."""
+        return sorted(k.frame for k in self.active.values() if k.frozen)
+
+    def keyframe_trajectory(self) -> Trajectory:
+        """Every keyframe so far: marginalised ones at their last estimate, then the window."""
+        rows = self.done + [(k.t, self.values.atPose3(X(k.n)).matrix()) for k in
+                            (self.active[n] for n in sorted(self.active))]
+        return Trajectory(np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]))
+
+    # -------------------------------------------------------------------------------------- internals
+    def _latest(self) -> _Keyframe:
+        return self.active[max(self.active)]
+
+    def _grid_shape(self) -> tuple[int, int]:
+        return next(iter(self.active.values())).disp.shape if self.active else (0, 0)
+
+    def _preintegrate(self, prev: _Keyframe, t: float, weight: float) -> gtsam.PreintegratedCombinedMeasurements:
+        if self.imu.t_last < t:
+            raise DataError(f"no IMU samples up to t={t:.6f} (last at {self.imu.t_last:.6f})")
+        bias = self.values.atConstantBias(B(prev.n))
+        params = self.params if weight == 1.0 else weighted_params(self.params, weight)
+        return preintegrate(self.imu.data(), prev.t, t, bias, params, 1.0 / self.imu.rate_hz)
+
+    def _reweighted_imu(self, ii: np.ndarray, jj: np.ndarray, w_u: np.ndarray) -> dict[int, gtsam.NonlinearFactor]:
+        """IMU factors rebuilt for consecutive window keyframes whose w^u (edge prev -> next) changed."""
+        out = {}
+        for e, (fi, fj) in enumerate(zip(ii.tolist(), jj.tolist())):
+            ni, nj = self.by_frame.get(fi), self.by_frame.get(fj)
+            if ni is None or nj is None or nj != ni + 1 or not np.isfinite(w_u[e]) or w_u[e] <= 0:
+                continue
+            kf = self.active[nj]
+            if abs(w_u[e] - kf.imu_weight) <= IMU_WEIGHT_CHANGE * kf.imu_weight:
+                continue
+            kf.imu_weight = float(w_u[e])
+            out[ni] = imu_factor(ni, nj, self._preintegrate(self.active[ni], kf.t, kf.imu_weight))
+        return out
+
+    def _solve(self, n: int, values: gtsam.Values, factors: dict, remove: list[int]) -> None:
+        self.values, consumed = self.window.update(n, values, factors, remove)
+        gone = [m for m in self.active if not self.values.exists(X(m))]
+        for m in sorted(gone):
+            kf = self.active.pop(m)
+            del self.by_frame[kf.frame]
+            self.done.append((kf.t, self.window.retired_poses.pop(m)))
+        for h in consumed:
+            src = h - VIS_HANDLE
+            if h >= VIS_HANDLE and src in self.active:
+                self.active[src].frozen = True
+        if self.active:
+            self.imu.trim_before(self.active[min(self.active)].t)

@@ -1,0 +1,128 @@
+"""Dense VIO backend core: real GTSAM window with dense visual factors and CombinedImuFactors, fed
+oracle factor packets (ground-truth correspondences) from a synthetic world with a noisy IMU."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.dense_visual import grid_intrinsics, project
+from backend.dense_vio import DenseVioBackend, DenseVioConfig
+from dvi_common.data.types import EUROC_IMU_NOISE
+from dvi_common.errors import DataError
+from dvi_common.payloads import DenseFactorPacketPayload, Header
+from dvi_common.synth.generator import START_TIME_NS, SynthConfig, SyntheticWorld
+
+KEYFRAME_GAP_S = 0.2
+DISP_INIT = 0.4
+RADIUS = 2
+
+
+def _grid_disp(depth: np.ndarray) -> np.ndarray:
+    """Mean inverse depth per 8x8 cell."""
+    h, w = depth.shape[0] // 8, depth.shape[1] // 8
+    return (1.0 / depth).reshape(h, 8, w, 8).mean((1, 3))
+
+
+class _World:
+    def __init__(self, seed=5, n=12, motion="slow"):
+        self.world = SyntheticWorld(SynthConfig(seed=seed, duration=n * KEYFRAME_GAP_S + 1.0, motion=motion,
+                                                width=64, height=48))
+        self.cam = self.world.cameras[0]
+        self.times = START_TIME_NS * 1e-9 + 0.3 + KEYFRAME_GAP_S * np.arange(n)
+        self.T_wb = self.world.body_pose(self.times)
+        self.vel = self.world.trajectory.position(self.world.local_time(self.times), 1)
+        self.disp = np.stack([_grid_disp(self.world.render_view(t)[1]) for t in self.times])
+        self.imu, _, _ = self.world.imu(noisy=True)
+        self.intr = grid_intrinsics(self.cam.K)
+        self.T_cw = np.linalg.inv(self.T_wb @ self.cam.T_bc)
+
+    def feed_imu(self, be: DenseVioBackend, t_until: float, start: int = 0) -> int:
+        k = start
+        while k < len(self.imu.t) and self.imu.t[k] <= t_until + 0.011:
+            be.add_imu(self.imu.t[k], self.imu.gyro[k], self.imu.accel[k])
+            k += 1
+        return k
+
+    def packet(self, frames: list[int], rng, noise=0.05, seq=0) -> DenseFactorPacketPayload:
+        ii, jj = zip(*[(i, j) for i in frames for j in frames if i != j and abs(i - j) <= RADIUS])
+        tgt = np.stack([project(self.T_cw[i], self.T_cw[j], self.disp[i], self.intr)[0] for i, j in zip(ii, jj)])
+        tgt = tgt + noise * rng.standard_normal(tgt.shape)
+        return DenseFactorPacketPayload(Header("factors", seq, float(self.times[max(frames)])), 0,
+                                        np.array(ii), np.array(jj), tgt.astype(np.float32),
+                                        np.ones_like(tgt, dtype=np.float32))
+
+
+def _run(w: _World, window: int, iterations: int = 3):
+    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=window))
+    rng = np.random.default_rng(0)
+    k_imu = 0
+    for k, t in enumerate(w.times):
+        k_imu = w.feed_imu(be, t, k_imu)
+        if k == 0:
+            be.add_keyframe(0, t, np.full(w.disp[0].shape, DISP_INIT), T_wb=w.T_wb[0], velocity=w.vel[0])
+            continue
+        be.add_keyframe(k, t, np.full(w.disp[0].shape, DISP_INIT))
+        frames = [int(f) for f in be.state().frame_indices]
+        for it in range(iterations):
+            state = be.apply_packet(w.packet(frames, rng, seq=k * 10 + it))
+    return be, state
+
+
+def test_oracle_correspondences_recover_the_trajectory_through_marginalisation():
+    w = _World()
+    be, state = _run(w, window=5)
+    traj = be.keyframe_trajectory()
+    assert len(traj.t) == len(w.times) and np.allclose(traj.t, w.times)
+    err = np.linalg.norm(traj.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
+    span = np.linalg.norm(w.T_wb[-1, :3, 3] - w.T_wb[0, :3, 3])
+    assert span > 0.2  # the camera really moved
+    assert err.max() < 0.025, err  # metres (the newest keyframes have had only a few iterations)
+    assert len(state.frame_indices) == 5 and be.frozen_frames()  # the window slid and froze sources
+    # inverse depths move from the constant start towards the truth (at 64x48 the parallax is a fraction of a
+    # grid pixel, so 0.05 px of target noise limits them to ~10-20 %)
+    for f in state.frame_indices:
+        rel = np.median(np.abs(state.depths[int(f)] / w.disp[int(f)] - 1.0))
+        rel0 = np.median(np.abs(DISP_INIT / w.disp[int(f)] - 1.0))
+        assert rel < 0.6 * rel0, (f, rel, rel0)
+
+
+def test_imu_alone_drifts_without_visual_factors():
+    """Control: the same run without packets is much worse, so the visual factors do the work above."""
+    w = _World()
+    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=5))
+    k_imu = 0
+    for k, t in enumerate(w.times):
+        k_imu = w.feed_imu(be, t, k_imu)
+        be.add_keyframe(k, t, np.full(w.disp[0].shape, DISP_INIT),
+                        **({"T_wb": w.T_wb[0], "velocity": w.vel[0]} if k == 0 else {}))
+    traj = be.keyframe_trajectory()
+    err = np.linalg.norm(traj.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
+    assert err.max() > 0.05, err  # vs < 0.025 with the visual factors
+
+
+def test_imu_weight_rebuilds_factors_and_bad_input_is_refused():
+    w = _World(n=4)
+    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=5))
+    w.feed_imu(be, w.times[1])
+    be.add_keyframe(0, w.times[0], w.disp[0], T_wb=w.T_wb[0], velocity=w.vel[0])
+    be.add_keyframe(1, w.times[1], w.disp[1])
+    with pytest.raises(DataError, match="not after"):
+        be.add_keyframe(1, w.times[1] + 0.1, w.disp[1])
+    with pytest.raises(DataError, match="finite positive"):
+        be.add_keyframe(2, w.times[2], np.full_like(w.disp[2], np.nan))
+    with pytest.raises(DataError, match="no IMU"):
+        be.add_keyframe(2, w.times[3] + 1.0, w.disp[2])
+    pk = w.packet([0, 1], np.random.default_rng(1))
+    pk.imu_weight = np.array([0.5, 0.5])
+    be.apply_packet(pk)
+    assert be.active[1].imu_weight == 0.5
+    bad = w.packet([0, 1], np.random.default_rng(1))
+    bad.target = bad.target[:, :2]
+    with pytest.raises(DataError, match="targets/weights"):
+        be.apply_packet(bad)
+    bad = w.packet([0, 1], np.random.default_rng(1))
+    bad.weight[0, 0, 0, 0] = np.inf
+    with pytest.raises(DataError, match="non-finite"):
+        be.apply_packet(bad)
+    assert not be.add_imu(w.times[1], [np.nan, 0, 0], [0, 0, 9.8])
