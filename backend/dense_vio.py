@@ -216,6 +216,20 @@ class DenseVioBackend:
             np.stack([self.values.atVector(V(k.n)) for k in kfs]), np.stack([b.gyroscope() for b in biases]),
             np.stack([b.accelerometer() for b in biases]), {k.frame: k.disp.astype(np.float32) for k in kfs})
 
+    def predict_pose(self, t: float) -> np.ndarray | None:
+        """(4,4) T_wb at time ``t`` after the newest keyframe, by IMU propagation from its estimate (None
+        before the first keyframe or without IMU up to ``t``)."""
+        if not self.active:
+            return None
+        last = self._latest()
+        if t <= last.t:
+            return self.values.atPose3(X(last.n)).matrix() if t == last.t else None
+        if self.imu.t_last < t:
+            return None
+        pim = self._preintegrate(last, t, 1.0)
+        state = make_state(self.values.atPose3(X(last.n)).matrix(), self.values.atVector(V(last.n)))
+        return state_T_wb(pim.predict(state, self.values.atConstantBias(B(last.n))))
+
     def frozen_frames(self) -> list[int]:
         """Frame indices of window keyframes whose edges are no longer used (see module notes)."""
         return sorted(k.frame for k in self.active.values() if k.frozen)

@@ -16,6 +16,8 @@ from pathlib import Path
 from dvi_common.errors import DataError
 
 EXIT_BAD_INPUT = 2
+CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
+DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
 
 
 def _resolution(s: str) -> tuple[int, int]:
@@ -149,10 +151,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from .run import RunFailed, RunOptions, evaluate_run, launch, run_sequential
 
+    if args.system == "dvi":
+        return _run_dvi(args)
+    resolution = args.resolution or CLASSIC_RESOLUTION
     opt = RunOptions(system=args.system, sensors=args.sensors, solver=args.solver, window=args.window,
-                     resolution=args.resolution, timeout_s=args.timeout, max_frames=args.max_frames,
+                     resolution=resolution, timeout_s=args.timeout, max_frames=args.max_frames,
                      realtime=args.realtime)
-    seq = open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=args.resolution)
+    seq = open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=resolution)
     if seq.imu is None or seq.imu_noise is None:
         raise DataError("the classic system needs IMU data and its noise parameters (imu0/sensor.yaml)",
                         args.dataset)
@@ -180,6 +185,40 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"{args.system} {args.sensors} {args.solver}: {metrics['frames']} frames, {metrics['keyframes']} "
               f"keyframes, ATE {'n/a' if ate is None else f'{ate:.4f} m'}, "
               f"RTF {metrics['rtf']}; outputs in {out}")
+    return 0
+
+
+def _run_dvi(args: argparse.Namespace) -> int:
+    """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU, sequential for now)."""
+    from dvi_common.data.open import open_sequence
+
+    from .dvi_run import load_network, run_dvi_sequential
+    from .run import RunOptions, evaluate_run
+
+    if args.sensors != "mono-imu":
+        raise DataError("the dvi system runs mono-imu (stereo is not implemented yet): pass --sensors mono-imu",
+                        args.dataset)
+    if not args.sequential:
+        raise DataError("the dvi system runs in --sequential mode (the zenoh processes are not wired yet)",
+                        args.dataset)
+    _, train_cfg = load_network(args.weights) if args.weights else (None, {})
+    resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]), train_cfg.get("height", DVI_RESOLUTION[1]))
+    seq = open_sequence(args.dataset, stereo=False, resolution=resolution)
+    if len(seq) == 0:
+        raise DataError("no frames to run on", args.dataset)
+    out = Path(args.out)
+    timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
+                                max_frames=args.max_frames)
+    opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", window=args.window, resolution=resolution)
+    metrics = evaluate_run(seq, out, opt, timing, True)
+    metrics["weights"] = args.weights or "untrained"
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        ate = metrics.get("ate_rmse")
+        print(f"dvi mono-imu: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
+              f"ATE {'n/a' if ate is None else f'{ate:.4f} m'}, RTF {metrics['rtf']}; outputs in {out}")
     return 0
 
 
@@ -234,11 +273,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_eval)
     r = sub.add_parser("run", help="run a SLAM system on a dataset (player, frontend, backend processes)")
     r.add_argument("dataset")
-    r.add_argument("--system", choices=["classic"], default="classic")
+    r.add_argument("--system", choices=["classic", "dvi"], default="classic",
+                   help="classic (KLT + smart factors) or dvi (learned frontend + dense GTSAM factors)")
+    r.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
+    r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
     r.add_argument("--sensors", choices=["stereo-imu", "mono-imu"], default="stereo-imu")
     r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
-    r.add_argument("--resolution", type=_resolution, default=(376, 240), help="WxH (default 376x240)")
+    r.add_argument("--resolution", type=_resolution, default=None,
+                   help="WxH (default: 376x240 for classic, the network's training size for dvi)")
     r.add_argument("--out", required=True, help="folder for trajectory.tum, metrics.json, plot, logs")
     r.add_argument("--sequential", action="store_true", help="one process, one thread (deterministic)")
     r.add_argument("--realtime", type=float, default=0.0, help="playback speed (0: as fast as consumed)")

@@ -1,0 +1,182 @@
+"""Learned DVI frontend: keyframe selection, the keyframe graph and one network iteration per backend state.
+
+State (DROID-SLAM's "video"): per keyframe its frame index, time and encoder outputs; per edge (i, j) the
+GRU hidden state. The estimate (poses, inverse depths) is owned by the backend and arrives as a
+:class:`StatePayload`; each :meth:`DviFrontend.iterate` looks up correlation at the projections that
+estimate induces, runs the multi-head update and returns a :class:`DenseFactorPacketPayload`.
+
+Keyframes: a frame becomes one when the network's flow to the last keyframe (one update at zero motion,
+DROID's motion filter) averages more than ``keyframe_flow`` grid pixels. A new keyframe gets edges in
+both directions to the ``radius`` previous ones; edges to keyframes outside the backend's window (or to
+sources it froze) are dropped.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dvi_common.data.types import PinholeCamera
+from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
+
+from . import lie_torch as lie
+from .clip_solver import FLOW_CLAMP, grid_intrinsics
+from .net.model import ENCODER_STRIDE
+from .projective import coords_grid, projective_transform
+
+log = logging.getLogger(__name__)
+
+KEYFRAME_FLOW_GRID_PX = 1.0
+"""Mean flow (grid pixels) to the last keyframe that makes a new keyframe: about the low end of the
+training clips' spacing (1-4 grid pixels between frames)."""
+MOTION_ITERATIONS = 3  # flow-only updates (no geometry) the motion filter runs on (last keyframe, frame)
+MAX_KEYFRAME_GAP_S = 0.5  # a keyframe at least this often: IMU preintegration weakens over long gaps
+
+
+@dataclass
+class DviFrontendConfig:
+    """Keyframe graph settings.
+
+    Attributes:
+        keyframe_flow: motion-filter threshold (grid pixels); radius: edges to this many previous keyframes.
+        iterations: network + backend iterations per new keyframe; feature_metric: send w^f and F^a.
+    """
+
+    keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
+    max_keyframe_gap_s: float = MAX_KEYFRAME_GAP_S
+    radius: int = 2
+    iterations: int = 4
+    feature_metric: bool = True
+
+
+@dataclass
+class _Keyframe:
+    frame: int
+    t: float
+    fmap: torch.Tensor  # (fdim,h,w)
+    net0: torch.Tensor  # (hidden,h,w)
+    inp: torch.Tensor  # (cdim,h,w)
+    app: torch.Tensor | None  # (adim,H,W)
+    sent_app: bool = False
+
+
+class DviFrontend:
+    """Keyframes, edges and network iterations for one monocular camera at the network's resolution.
+
+    Args:
+        model: :class:`frontend.net.model.DVINet` (eval mode) or :class:`frontend.onnx_runtime.OnnxDVINet`.
+        camera: the camera at the resolution of the images passed in (multiples of 8).
+    """
+
+    def __init__(self, model, camera: PinholeCamera, config: DviFrontendConfig | None = None):
+        self.model = model
+        self.cfg = config or DviFrontendConfig()
+        self.camera = camera
+        if camera.width % ENCODER_STRIDE or camera.height % ENCODER_STRIDE:
+            raise ValueError(f"image size {camera.width}x{camera.height} must be a multiple of {ENCODER_STRIDE}")
+        K = camera.K
+        self.intr = grid_intrinsics(torch.tensor([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dtype=torch.float32))
+        self.h, self.w = camera.height // ENCODER_STRIDE, camera.width // ENCODER_STRIDE
+        self.T_bc = torch.as_tensor(camera.T_bc, dtype=torch.float32)
+        self.keyframes: list[_Keyframe] = []
+        self.hidden: dict[tuple[int, int], torch.Tensor] = {}  # (frame i, frame j) -> (hidden,h,w)
+        self.frames_seen = 0
+
+    # ------------------------------------------------------------------------------------ keyframes
+    @torch.no_grad()
+    def add_frame(self, frame: int, t: float, image: np.ndarray) -> bool:
+        """Encode a grey uint8 image (H,W); keep it as a keyframe when it moved enough. Returns True if kept."""
+        if image.shape != (self.camera.height, self.camera.width):
+            raise ValueError(f"frame {frame}: image {image.shape} does not match the camera "
+                             f"{self.camera.height}x{self.camera.width}")
+        self.frames_seen += 1
+        x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32) / 255.0)[None, None]
+        enc = self.model.encode(x, appearance=self.cfg.feature_metric)
+        kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
+                       None if enc.app is None else enc.app[0])
+        if self.keyframes:
+            last = self.keyframes[-1]
+            if kf.t - last.t < self.cfg.max_keyframe_gap_s and self._motion(last, kf) < self.cfg.keyframe_flow:
+                return False
+        self.keyframes.append(kf)
+        n = len(self.keyframes)
+        for prev in self.keyframes[max(0, n - 1 - self.cfg.radius):n - 1]:
+            for a, b in ((prev, kf), (kf, prev)):
+                self.hidden[(a.frame, b.frame)] = a.net0.clone()
+        return True
+
+    def _motion(self, last: _Keyframe, new: _Keyframe) -> float:
+        """Mean flow (grid pixels) from ``last`` to ``new`` after a few flow-only network updates from zero
+        motion (DROID's motion filter, iterated like RAFT so a partly trained network still converges)."""
+        from .net.corr import CorrPyramid
+
+        cfg = self.model.cfg
+        corr_fn = CorrPyramid(last.fmap[None], new.fmap[None], cfg.corr_levels, cfg.corr_radius)
+        coords0 = coords_grid(self.h, self.w, last.fmap.dtype)[None]
+        coords1 = coords0.clone()
+        net = last.net0[None]
+        for _ in range(MOTION_ITERATIONS):
+            flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
+            net, delta, _, _, _ = self.model.update(net, last.inp[None], corr_fn(coords1), flow)
+            coords1 = coords1 + delta.permute(0, 2, 3, 1)
+        return float((coords1 - coords0).norm(dim=-1).mean())
+
+    def forget(self, window_frames: list[int], frozen: list[int] = ()) -> None:
+        """Drop keyframes the backend no longer holds and edges it no longer uses."""
+        keep = set(int(f) for f in window_frames)
+        frozen = set(int(f) for f in frozen)
+        self.keyframes = [k for k in self.keyframes if k.frame in keep]
+        self.hidden = {e: h for e, h in self.hidden.items() if e[0] in keep and e[1] in keep and e[0] not in frozen}
+
+    # ------------------------------------------------------------------------------------ iterations
+    @torch.no_grad()
+    def iterate(self, state: StatePayload, iteration: int = 0) -> DenseFactorPacketPayload | None:
+        """One network iteration at the backend's estimate; None when there is no edge to update."""
+        self.forget(list(state.frame_indices))
+        if not self.hidden:
+            return None
+        index = {int(f): k for k, f in enumerate(state.frame_indices)}
+        by_frame = {k.frame: k for k in self.keyframes}
+        edges = [e for e in self.hidden if e[0] in index and e[1] in index]
+        ii = torch.tensor([index[a] for a, _ in edges])
+        jj = torch.tensor([index[b] for _, b in edges])
+        T_wc = torch.as_tensor(state.T_wb, dtype=torch.float32) @ self.T_bc
+        G = lie.inv(T_wc)
+        disps = torch.stack([torch.as_tensor(state.depths[int(f)], dtype=torch.float32) for f in state.frame_indices])
+        coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
+        from .net.corr import CorrPyramid
+
+        cfg = self.model.cfg
+        f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
+        f2 = torch.stack([by_frame[b].fmap for _, b in edges])
+        corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
+        coords0 = coords_grid(self.h, self.w, coords1.dtype)
+        flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
+        net = torch.stack([self.hidden[e] for e in edges])
+        inp = torch.stack([by_frame[a].inp for a, _ in edges])
+        net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, flow)
+        for e, h in zip(edges, net):
+            self.hidden[e] = h
+        target = coords1 + delta.permute(0, 2, 3, 1)
+        appearance = {}
+        if self.cfg.feature_metric:
+            for k in self.keyframes:
+                if k.app is not None and not k.sent_app:
+                    appearance[k.frame] = k.app.numpy().astype(np.float32)
+                    k.sent_app = True
+        frames = np.array([a for a, _ in edges], np.int64), np.array([b for _, b in edges], np.int64)
+        return DenseFactorPacketPayload(
+            Header("factors", iteration, float(state.times[-1]) if len(state.times) else 0.0), iteration,
+            frames[0], frames[1], target.numpy().astype(np.float32),
+            w_r.permute(0, 2, 3, 1).numpy().astype(np.float32),
+            w_f[:, 0].numpy().astype(np.float32) if self.cfg.feature_metric else None, appearance,
+            w_u.numpy().astype(np.float32))
+
+    def initial_depth(self) -> np.ndarray:
+        """(h,w) starting inverse depth of a new keyframe (the clip solver's constant, as in training)."""
+        from .clip_solver import DISP_INIT
+
+        return np.full((self.h, self.w), DISP_INIT)

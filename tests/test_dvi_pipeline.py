@@ -1,0 +1,70 @@
+"""The learned DVI system end to end in one process: network frontend -> codec -> GTSAM dense backend."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dvi_common.data.open import open_sequence
+from dvi_common.synth.asl_writer import write_asl
+from dvi_common.synth.generator import SynthConfig
+from dvi_common.trajectory_io import read_tum
+from dvi_slam.dvi_run import run_dvi_sequential
+from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
+from frontend.net.config import NetConfig
+from frontend.net.model import DVINet
+from frontend.train.trainer import TrainConfig, save_checkpoint
+
+TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dvi")
+    write_asl(SynthConfig(seed=12, duration=2.0, motion="fast", width=64, height=48), root / "seq", workers=1,
+              progress=False)
+    torch.manual_seed(0)
+    weights = root / "tiny.pt"
+    save_checkpoint(weights, DVINet(TINY), None, None, 0, TINY, TrainConfig(width=64, height=48))
+    return root / "seq", weights
+
+
+def test_sequential_run_writes_a_pose_per_frame(sequence, tmp_path):
+    seq_dir, weights = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    out = tmp_path / "run"
+    res = run_dvi_sequential(seq, out, str(weights), window=5, iterations=2, max_frames=30)
+    traj = read_tum(out / "trajectory.tum")
+    kfs = read_tum(out / "keyframes.tum")
+    assert len(traj.t) == 30 and np.allclose(traj.t, seq.frame_times[:30])  # every frame gets a pose
+    assert 2 <= len(kfs.t) == res["keyframes"] <= 30
+    assert np.all(np.isfinite(traj.T)) and np.allclose(traj.T[:, 3], [0, 0, 0, 1])
+    # keyframes are at least every MAX_KEYFRAME_GAP_S apart in time
+    assert np.diff(kfs.t).max() <= DviFrontendConfig().max_keyframe_gap_s + 0.051
+
+
+def test_frontend_graph_edges_and_forgetting(sequence):
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
+    for i in range(4):
+        assert fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+    assert set(fe.hidden) == {(a, b) for a in range(4) for b in range(4) if a != b and abs(a - b) <= 2}
+    fe.forget([1, 2, 3], frozen=[1])
+    assert [k.frame for k in fe.keyframes] == [1, 2, 3]
+    assert set(fe.hidden) == {(2, 1), (2, 3), (3, 1), (3, 2)}
+    with pytest.raises(ValueError, match="does not match"):
+        fe.add_frame(9, 9.0, np.zeros((10, 10), np.uint8))
+
+
+def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
+    seq_dir, weights = sequence
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--out",
+                        str(tmp_path / "x"), "--weights", str(weights), "--sequential"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "mono-imu" in r.stderr
