@@ -68,3 +68,18 @@ def test_data_without_depth_or_layout_is_refused(tmp_path):
     if EUROC_EXCERPT.is_dir():  # real EuRoC has poses but no depth: no flow supervision
         with pytest.raises(DataError, match="depth"):
             DatasetClipSampler(EUROC_EXCERPT, 64, 48, n_frames=3)
+
+
+def test_train_cli_on_recorded_data(recordings, tmp_path):
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("net: {fdim: 16, hidden: 16, cdim: 16, corr_levels: 2, corr_radius: 2, adim: 4, unet_base: 8,"
+                   " enc_base: 8}\ntrain: {width: 64, height: 48, frames: 3, iters: 2, edge_radius: 1}\n")
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "train", "--stage", "1", "--config", str(cfg), "--out",
+                        str(tmp_path / "run"), "--steps", "1", "--data", str(recordings), "--device", "cpu",
+                        "--quiet", "--no-plot"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert len(rows) == 2 and (tmp_path / "run" / "last.pt").is_file()

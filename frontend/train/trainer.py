@@ -72,8 +72,9 @@ def lr_factor(step: int, total: int) -> float:
     return max(0.0, (total - step) / max(total - warm, 1))
 
 
-def train_config_from(data: dict | None = None, **overrides) -> TrainConfig:
-    data = dict(data or {})
+def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfig:
+    """TrainConfig from a YAML ``train:`` section, then non-None overrides (the CLI)."""
+    data = dict(section or {})
     data.update({k: v for k, v in overrides.items() if v is not None})
     if "losses" in data and isinstance(data["losses"], dict):
         data["losses"] = LossWeights(**data["losses"])
