@@ -28,7 +28,7 @@ from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
 
 from .dense_factor import DenseVisualFactor
 from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_source
-from .imu import imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
+from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
 from .window_solvers import LmWindow, SolverOptions
 
@@ -39,6 +39,7 @@ VIS_HANDLE = 1 << 40
 of their first keyframe, priors are negative."""
 PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
+LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
 @dataclass
@@ -97,6 +98,7 @@ class DenseVioBackend:
         self.done: list[tuple[float, np.ndarray]] = []  # (t, T_wb) of marginalised keyframes
         self._count = 0
         self.packets = 0
+        self._written: int | None = None  # keyframe number whose pose went out through handle()
 
     # ---------------------------------------------------------------------------------------- inputs
     def add_imu(self, t: float, gyro, accel) -> bool:
@@ -205,6 +207,63 @@ class DenseVioBackend:
                 self.active[n].disp = f.depth_update(self.values, self.active[n].disp)
         return self.state(packet.header.stamp)
 
+    def handle(self, packet: DenseFactorPacketPayload) -> tuple[StatePayload, list[tuple[float, np.ndarray]]]:
+        """A frontend packet, in wire order: poses for its non-keyframe times, the keyframe it opens (the first
+        one levelled by the accelerometer, at rest velocity), then its edges.
+
+        Returns the new state and the (t, T_wb) poses that are now final enough to write, in time order: the
+        previous keyframe's estimate once a later frame arrives, then IMU predictions for ``pose_times``.
+        """
+        poses: list[tuple[float, np.ndarray]] = []
+        times = [] if packet.pose_times is None else [float(t) for t in packet.pose_times]
+        if packet.new_keyframe is not None or times:
+            poses += self.flush()
+        for t in times:
+            T = self.predict_pose(t)
+            if T is None:
+                log.warning("no pose for the frame at t=%.6f (before the first keyframe or without IMU)", t)
+            else:
+                poses.append((t, T))
+        if packet.new_keyframe is not None:
+            t = float(packet.new_keyframe_t)
+            depth = np.asarray(packet.new_keyframe_depth, float)
+            if not self.active:
+                self.add_keyframe(int(packet.new_keyframe), t, depth, T_wb=self.levelled_pose(t), velocity=np.zeros(3))
+            else:
+                self.add_keyframe(int(packet.new_keyframe), t, depth)
+        if len(packet.ii):
+            return self.apply_packet(packet), poses
+        return self.state(packet.header.stamp), poses
+
+    def imu_needed(self, packet: DenseFactorPacketPayload) -> float:
+        """Time up to which IMU samples must be buffered before :meth:`handle` can process ``packet``."""
+        t = max([float(x) for x in packet.pose_times] if packet.pose_times is not None else [], default=-np.inf)
+        if packet.new_keyframe is not None:
+            t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else LEVELLING_HALF_WINDOW_S))
+        return t
+
+    def flush(self) -> list[tuple[float, np.ndarray]]:
+        """The newest keyframe's (t, T_wb) if it has not been handed out yet (call at the end of a run)."""
+        if not self.active or self._written == self._latest().n:
+            return []
+        last = self._latest()
+        self._written = last.n
+        return [(last.t, self.values.atPose3(X(last.n)).matrix())]
+
+    def levelled_pose(self, t: float) -> np.ndarray:
+        """(4,4) T_wb at the origin, yaw 0, whose roll and pitch put the mean specific force of the IMU samples
+        within LEVELLING_HALF_WINDOW_S of ``t`` along world +z (exact at rest; tilted by the motion's acceleration
+        otherwise, which the window's IMU factors then correct within the first-pose prior)."""
+        from .vi_init import gravity_aligned_rotation
+
+        imu = self.imu.data()
+        m = np.abs(imu.t - t) <= LEVELLING_HALF_WINDOW_S
+        if m.sum() < 3:
+            raise DataError(f"no IMU samples around the first keyframe (t={t:.3f}) to level it")
+        T = np.eye(4)
+        T[:3, :3] = gravity_aligned_rotation(-imu.accel[m].mean(0), np.eye(3))
+        return T
+
     # ---------------------------------------------------------------------------------------- outputs
     def state(self, stamp: float = 0.0) -> StatePayload:
         """The window's keyframes (oldest first) with poses, velocities, biases and inverse depths."""
@@ -224,7 +283,7 @@ class DenseVioBackend:
         last = self._latest()
         if t <= last.t:
             return self.values.atPose3(X(last.n)).matrix() if t == last.t else None
-        if self.imu.t_last < t:
+        if self.imu.t_last < t - MAX_EXTRAPOLATION_S:
             return None
         pim = self._preintegrate(last, t, 1.0)
         state = make_state(self.values.atPose3(X(last.n)).matrix(), self.values.atVector(V(last.n)))
@@ -248,7 +307,7 @@ class DenseVioBackend:
         return next(iter(self.active.values())).disp.shape if self.active else (0, 0)
 
     def _preintegrate(self, prev: _Keyframe, t: float, weight: float) -> gtsam.PreintegratedCombinedMeasurements:
-        if self.imu.t_last < t:
+        if self.imu.t_last < t - MAX_EXTRAPOLATION_S:
             raise DataError(f"no IMU samples up to t={t:.6f} (last at {self.imu.t_last:.6f})")
         bias = self.values.atConstantBias(B(prev.n))
         params = self.params if weight == 1.0 else weighted_params(self.params, weight)

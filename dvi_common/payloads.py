@@ -105,6 +105,10 @@ class DenseFactorPacketPayload:
         appearance: keyframe index -> (C,H,W) full-resolution appearance features (only keyframes the
             backend has not received yet need to be sent).
         imu_weight: optional (E,) IMU confidence w^u per edge.
+        new_keyframe, new_keyframe_t, new_keyframe_depth: a keyframe (frame index, time, (h,w) initial inverse
+            depth) the backend opens before applying the edges (a new keyframe's first packet has no edges).
+        pose_times: optional (F,) times of the non-keyframes since the previous packet (the backend writes
+            their IMU-propagated poses).
     """
 
     header: Header
@@ -116,3 +120,7 @@ class DenseFactorPacketPayload:
     feature_weight: np.ndarray | None = None
     appearance: dict[int, np.ndarray] = field(default_factory=dict)
     imu_weight: np.ndarray | None = None
+    new_keyframe: int | None = None
+    new_keyframe_t: float = 0.0
+    new_keyframe_depth: np.ndarray | None = None
+    pose_times: np.ndarray | None = None

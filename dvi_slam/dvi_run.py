@@ -18,7 +18,6 @@ from dvi_common.trajectory_io import TumWriter, write_tum
 
 log = logging.getLogger(__name__)
 
-ATTITUDE_WINDOW_S = 0.1  # accelerometer average (around the first keyframe) that levels the first pose
 FIRST_VELOCITY_SIGMA = 0.5  # m/s: the first keyframe's velocity is unknown (0 +- this)
 FIRST_ROTATION_SIGMA = 0.05  # rad: levelled by the accelerometer, which also sees the motion's acceleration
 
@@ -42,19 +41,6 @@ def load_network(weights: str | None, onnx_dir: str | None = None):
     return model, ck.get("train_config", {})
 
 
-def levelled_pose(imu, t: float) -> np.ndarray:
-    """(4,4) T_wb at the origin whose roll and pitch put the mean specific force around ``t`` along +z."""
-    from backend.vi_init import gravity_aligned_rotation
-
-    m = (imu.t >= t - ATTITUDE_WINDOW_S) & (imu.t <= t + ATTITUDE_WINDOW_S)
-    if m.sum() < 3:
-        raise DataError(f"no IMU samples around the first keyframe (t={t:.3f})")
-    g_b = -imu.accel[m].mean(0)  # gravity direction in the body frame
-    T = np.eye(4)
-    T[:3, :3] = gravity_aligned_rotation(g_b, np.eye(3))
-    return T
-
-
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None) -> dict:
     """Run the learned system on an open mono+IMU sequence (at the network's resolution)."""
@@ -62,7 +48,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
     from dvi_common.pipeline.player import imu_index_after
     from dvi_common.transport import codec
-    from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
+    from frontend.dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
 
     if seq.imu is None or seq.imu_noise is None:
         raise DataError("the DVI system needs IMU data and its noise parameters", seq.name)
@@ -77,39 +63,31 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
-    keyframes = 0
     with TumWriter(out / "trajectory.tum") as writer:
+        def exchange(packet):
+            nonlocal k_imu
+            packet = codec.decode(DenseFactorPacketPayload, codec.encode(packet))
+            k_end = imu_index_after(seq.imu, be.imu_needed(packet))
+            for k in range(k_imu, k_end):  # what the player would have sent by then
+                be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k])
+            k_imu = max(k_imu, k_end)
+            state, poses = be.handle(packet)
+            for t, T in poses:
+                writer.write(t, T)
+            return codec.decode(StatePayload, codec.encode(state))
+
+        session = DviFrontendSession(fe, exchange)
+        keyframes = 0
         for i in range(n):
             t = float(seq.frame_times[i])
-            k_end = imu_index_after(seq.imu, t)
-            for k in range(k_imu, k_end):
-                be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k])
-            k_imu = k_end
             try:
                 image = seq.frame(i).images[cam.name]
             except DataError as exc:
                 log.error("skipping frame %d: %s", i, exc)
                 continue
-            if not fe.add_frame(i, t, image):
-                T = be.predict_pose(t)
-                if T is not None:
-                    writer.write(t, T)
-                continue
-            keyframes += 1
-            if keyframes == 1:
-                be.add_keyframe(i, t, fe.initial_depth(), T_wb=levelled_pose(seq.imu, t), velocity=np.zeros(3))
-            else:
-                last = be.state()
-                disp0 = np.full(fe.initial_depth().shape, float(np.median(last.depths[int(last.frame_indices[-1])])))
-                be.add_keyframe(i, t, disp0)
-            state = be.state(t)
-            for it in range(iterations):
-                packet = fe.iterate(state, it)
-                if packet is None:
-                    break
-                packet = codec.decode(DenseFactorPacketPayload, codec.encode(packet))
-                state = codec.decode(StatePayload, codec.encode(be.apply_packet(packet)))
-            fe.forget(list(state.frame_indices), be.frozen_frames())
-            writer.write(t, state.T_wb[-1])
+            keyframes += session.add_frame(i, t, image)
+        session.finish()
+        for t, T in be.flush():
+            writer.write(t, T)
     write_tum(out / "keyframes.tum", be.keyframe_trajectory())
     return {"wall_s": time.time() - t0, "keyframes": keyframes}

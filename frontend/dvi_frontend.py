@@ -180,3 +180,61 @@ class DviFrontend:
         from .clip_solver import DISP_INIT
 
         return np.full((self.h, self.w), DISP_INIT)
+
+
+class DviFrontendSession:
+    """Frames in, factor packets out, one backend state back per packet (request / response).
+
+    The loop both the sequential runner and the frontend process drive; ``exchange(packet)`` delivers a
+    packet to the backend and returns its answer. A new keyframe costs ``1 + iterations`` exchanges: one that
+    opens it (no edges; it carries the times of the non-keyframes since the previous packet), then one per
+    network iteration.
+    """
+
+    def __init__(self, frontend: DviFrontend, exchange):
+        self.fe = frontend
+        self.exchange = exchange
+        self.pending: list[float] = []
+        self.state: StatePayload | None = None
+        self.sent = 0
+
+    def add_frame(self, frame: int, t: float, image: np.ndarray) -> bool:
+        """Process one frame; returns True if it became a keyframe."""
+        if not self.fe.add_frame(frame, t, image):
+            self.pending.append(float(t))
+            return False
+        self.state = self._send(self._control_packet(t, new_keyframe=frame))
+        for it in range(self.fe.cfg.iterations):
+            packet = self.fe.iterate(self.state, it)
+            if packet is None:
+                break
+            self.state = self._send(packet, t)
+        self.fe.forget(list(self.state.frame_indices))
+        return True
+
+    def finish(self) -> None:
+        """Ask for the poses of the trailing non-keyframes (and the last keyframe's final estimate)."""
+        self._send(self._control_packet(self.pending[-1] if self.pending else 0.0))
+
+    def _initial_depth(self) -> np.ndarray:
+        """A new keyframe starts at the median inverse depth of the newest keyframe (constant at the start)."""
+        if self.state is None or not len(self.state.frame_indices):
+            return self.fe.initial_depth()
+        last = self.state.depths[int(self.state.frame_indices[-1])]
+        return np.full(last.shape, float(np.median(last)))
+
+    def _control_packet(self, t: float, new_keyframe: int | None = None) -> DenseFactorPacketPayload:
+        h, w = self.fe.h, self.fe.w
+        pkt = DenseFactorPacketPayload(Header("factors", 0, float(t)), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                       np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32),
+                                       pose_times=np.asarray(self.pending, np.float64))
+        if new_keyframe is not None:
+            pkt.new_keyframe, pkt.new_keyframe_t = int(new_keyframe), float(t)
+            pkt.new_keyframe_depth = self._initial_depth().astype(np.float32)
+        self.pending = []
+        return pkt
+
+    def _send(self, packet: DenseFactorPacketPayload, t: float | None = None) -> StatePayload:
+        packet.header = Header("factors", self.sent, packet.header.stamp if t is None else float(t))
+        self.sent += 1
+        return self.exchange(packet)

@@ -62,6 +62,11 @@ def sample_payloads(rng: np.random.Generator) -> list:
         ),
         DenseFactorPacketPayload(_header("factors"), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
                                  np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32)),
+        DenseFactorPacketPayload(_header("factors"), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                 np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32),
+                                 new_keyframe=42, new_keyframe_t=3.25,
+                                 new_keyframe_depth=rng.random((h, w)).astype(np.float32),
+                                 pose_times=np.array([3.1, 3.15, 3.2])),
         StatePayload(_header("state"), np.array([3, 4], np.int64), np.array([0.1, 0.2]),
                      np.stack([np.eye(4), np.eye(4)]), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
                      rng.normal(size=(2, 3)), depths={3: rng.random((4, 5)), -1: np.full((4, 5), np.nan)}),
@@ -126,7 +131,7 @@ def test_every_payload_type_has_a_schema():
     assert types == {k.payload_type for k in codec.KINDS}
 
 
-@pytest.mark.parametrize("index", range(9))
+@pytest.mark.parametrize("index", range(10))
 def test_round_trip_every_payload_type(index):
     payload = sample_payloads(np.random.default_rng(index))[index]
     data = codec.encode(payload)
@@ -173,6 +178,17 @@ def test_encode_rejects_inconsistent_payloads(bad, reason):
     p = ImuBatchPayload(_header(), np.zeros(5), np.zeros((5, 3)), np.zeros((5, 3)))
     bad(p)
     with pytest.raises(InvalidPayload, match=reason):
+        codec.encode(p)
+
+
+def test_new_keyframe_needs_its_depth():
+    h, w = 3, 4
+    p = DenseFactorPacketPayload(_header("factors"), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                 np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32), new_keyframe=3)
+    with pytest.raises(InvalidPayload, match="come together"):
+        codec.encode(p)
+    p.new_keyframe_depth = np.ones((h + 1, w), np.float32)  # disagrees with the targets' grid
+    with pytest.raises(InvalidPayload, match="disagrees"):
         codec.encode(p)
 
 

@@ -222,6 +222,13 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
         array_to_proto(p.imu_weight, m.imu_weight)
     for k, a in p.appearance.items():
         array_to_proto(a, m.appearance[int(k)])
+    if p.new_keyframe is not None:
+        m.new_keyframe = int(p.new_keyframe)
+        m.new_keyframe_t = float(p.new_keyframe_t)
+    if p.new_keyframe_depth is not None:
+        array_to_proto(p.new_keyframe_depth, m.new_keyframe_depth)
+    if p.pose_times is not None:
+        array_to_proto(p.pose_times, m.pose_times)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -231,7 +238,10 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         "ii": (p.ii, ("E",)), "jj": (p.jj, ("E",)),
         "target": (p.target, ("E", "h", "w", 2)), "weight": (p.weight, ("E", "h", "w", 2)),
         "feature_weight": (fw, fw_spec), "imu_weight": (p.imu_weight, ("E",)),
+        "new_keyframe_depth": (p.new_keyframe_depth, ("h", "w")), "pose_times": (p.pose_times, ("F",)),
     })
+    if (p.new_keyframe is None) != (p.new_keyframe_depth is None):
+        raise InvalidPayload("new_keyframe and new_keyframe_depth come together")
     _check_integer("ii", p.ii)
     _check_integer("jj", p.jj)
     for k, a in p.appearance.items():
@@ -249,6 +259,10 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         feature_weight=_optional(m, "feature_weight"),
         appearance=_array_map_from_proto(m.appearance, "appearance"),
         imu_weight=_optional(m, "imu_weight"),
+        new_keyframe=int(m.new_keyframe) if m.HasField("new_keyframe") else None,
+        new_keyframe_t=float(m.new_keyframe_t),
+        new_keyframe_depth=_optional(m, "new_keyframe_depth"),
+        pose_times=_optional(m, "pose_times"),
     )
     _factors_check(p)
     return p
