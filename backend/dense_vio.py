@@ -39,6 +39,7 @@ VIS_HANDLE = 1 << 40
 of their first keyframe, priors are negative."""
 PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
+IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
@@ -240,7 +241,7 @@ class DenseVioBackend:
         t = max([float(x) for x in packet.pose_times] if packet.pose_times is not None else [], default=-np.inf)
         if packet.new_keyframe is not None:
             t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else LEVELLING_HALF_WINDOW_S))
-        return t
+        return t + IMU_LOOKAHEAD_S
 
     def flush(self) -> list[tuple[float, np.ndarray]]:
         """The newest keyframe's (t, T_wb) if it has not been handed out yet (call at the end of a run)."""

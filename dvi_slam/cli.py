@@ -189,30 +189,44 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run_dvi(args: argparse.Namespace) -> int:
-    """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU, sequential for now)."""
+    """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU)."""
     from dvi_common.data.open import open_sequence
 
     from .dvi_run import load_network, run_dvi_sequential
-    from .run import RunOptions, evaluate_run
+    from .run import RunFailed, RunOptions, evaluate_run, launch
 
     if args.sensors != "mono-imu":
         raise DataError("the dvi system runs mono-imu (stereo is not implemented yet): pass --sensors mono-imu",
                         args.dataset)
-    if not args.sequential:
-        raise DataError("the dvi system runs in --sequential mode (the zenoh processes are not wired yet)",
-                        args.dataset)
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
-    resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]), train_cfg.get("height", DVI_RESOLUTION[1]))
+    resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
+                                     train_cfg.get("height", DVI_RESOLUTION[1]))
     seq = open_sequence(args.dataset, stereo=False, resolution=resolution)
-    if len(seq) == 0:
+    if seq.imu is None or seq.imu_noise is None:
+        raise DataError("the dvi system needs IMU data and its noise parameters (imu0/sensor.yaml)", args.dataset)
+    if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
-    timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
-                                max_frames=args.max_frames)
-    opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", window=args.window, resolution=resolution)
-    metrics = evaluate_run(seq, out, opt, timing, True)
+    opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", window=args.window, resolution=resolution,
+                     timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
+                     weights=args.weights, iterations=args.iterations)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda *_: sys.exit(143))
+    try:
+        if args.sequential:
+            timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
+                                        max_frames=args.max_frames)
+        else:
+            timing = launch(args.dataset, out, opt)
+    except RunFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.code if exc.code == EXIT_BAD_INPUT else 1
+    metrics = evaluate_run(seq, out, opt, timing, args.sequential)
     metrics["weights"] = args.weights or "untrained"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if metrics["frames"] == 0:
+        print(f"error: the dvi backend wrote no poses (see {out})", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(metrics))
     else:

@@ -41,10 +41,18 @@ def load_network(weights: str | None, onnx_dir: str | None = None):
     return model, ck.get("train_config", {})
 
 
+def backend_config(window: int = 8):
+    """The dense VIO settings of a run (sequential and processes alike)."""
+    from backend.dense_vio import DenseVioConfig
+
+    return DenseVioConfig(window=window, first_velocity_sigma=FIRST_VELOCITY_SIGMA,
+                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3))
+
+
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None) -> dict:
     """Run the learned system on an open mono+IMU sequence (at the network's resolution)."""
-    from backend.dense_vio import DenseVioBackend, DenseVioConfig
+    from backend.dense_vio import DenseVioBackend
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
     from dvi_common.pipeline.player import imu_index_after
     from dvi_common.transport import codec
@@ -57,9 +65,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     cam = seq.camera
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations))
     rate = 1.0 / float(np.median(np.diff(seq.imu.t)))
-    cfg = DenseVioConfig(window=window, first_velocity_sigma=FIRST_VELOCITY_SIGMA,
-                         first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3))
-    be = DenseVioBackend(cam, seq.imu_noise, rate, cfg)
+    be = DenseVioBackend(cam, seq.imu_noise, rate, backend_config(window))
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))

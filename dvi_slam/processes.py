@@ -19,6 +19,7 @@ from pathlib import Path
 from dvi_common.errors import DataError
 
 SENSORS = ("stereo-imu", "mono-imu")
+SYSTEMS = ("classic", "dvi")
 DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 PROCESS_REPORT = "process_{}.json"
 
@@ -112,13 +113,17 @@ def main_player(argv=None) -> int:
     def build(p):
         p.add_argument("--realtime", type=float, default=0.0, help="playback speed, 0 = as fast as consumed")
         p.add_argument("--max-frames", type=int, default=None)
+        p.add_argument("--system", choices=SYSTEMS, default="classic",
+                       help="who paces the player: classic backends count frames, the dvi backend packets")
 
     def run(args, seq, transport):
         from dvi_common.pipeline.player import play
 
         imu_topic_subs = 1 if seq.imu is not None else 0
         expect = {"frames": 1, **({"imu": imu_topic_subs} if imu_topic_subs else {})}
-        consumers = ("frontend", "backend") if imu_topic_subs else ("frontend",)
+        # the classic backend acknowledges one feature packet per frame; the dvi backend answers the
+        # frontend's packets (a few per keyframe), so only the frontend paces the player there
+        consumers = ("frontend", "backend") if imu_topic_subs and args.system == "classic" else ("frontend",)
         return {"frames": play(seq, transport, realtime=args.realtime, max_frames=args.max_frames, expect=expect,
                                consumers=consumers, idle_timeout_s=args.idle_timeout)}
 
@@ -127,9 +132,20 @@ def main_player(argv=None) -> int:
 
 def main_frontend(argv=None) -> int:
     def build(p):
-        p.add_argument("--system", choices=["classic"], default="classic")
+        p.add_argument("--system", choices=SYSTEMS, default="classic")
+        p.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
+        p.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
 
     def run(args, seq, transport):
+        if args.system == "dvi":
+            from frontend.dvi_frontend import DviFrontendConfig
+            from frontend.dvi_node import run_dvi_frontend
+
+            from .dvi_run import load_network
+
+            model, _ = load_network(args.weights)
+            return run_dvi_frontend(transport, model, seq.camera, DviFrontendConfig(iterations=args.iterations),
+                                    idle_timeout_s=args.idle_timeout)
         from frontend.classic_node import run_classic_frontend
 
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
@@ -140,17 +156,27 @@ def main_frontend(argv=None) -> int:
 
 def main_backend(argv=None) -> int:
     def build(p):
-        p.add_argument("--system", choices=["classic"], default="classic")
+        p.add_argument("--system", choices=SYSTEMS, default="classic")
         p.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
         p.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
 
     def run(args, seq, transport):
-        from backend.classic_node import run_classic_backend
-
         if seq.imu is None or seq.imu_noise is None:
-            raise DataError("the classic VIO backend needs IMU data and its noise parameters", args.dataset)
+            raise DataError(f"the {args.system} VIO backend needs IMU data and its noise parameters", args.dataset)
         if not args.out:
             raise DataError("dvi-backend needs --out for the trajectory")
+        if args.system == "dvi":
+            import numpy as np
+
+            from backend.dense_node import run_dvi_backend
+
+            from .dvi_run import backend_config
+
+            rate = 1.0 / float(np.median(np.diff(seq.imu.t)))
+            return run_dvi_backend(transport, seq.camera, seq.imu_noise, rate, args.out, backend_config(args.window),
+                                   idle_timeout_s=args.idle_timeout)
+        from backend.classic_node import run_classic_backend
+
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
         return run_classic_backend(transport, cams, seq.imu_noise, args.out, solver=args.solver,
                                    sensors=args.sensors, window=args.window, idle_timeout_s=args.idle_timeout)

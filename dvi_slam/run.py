@@ -55,6 +55,8 @@ class RunOptions:
     idle_timeout_s: float = 60.0
     realtime: float = 0.0
     max_frames: int | None = None
+    weights: str | None = None  # dvi: network checkpoint
+    iterations: int = 4  # dvi: network + backend iterations per keyframe
 
 
 def _free_ports(n: int) -> list[int]:
@@ -87,9 +89,11 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
     argv = {
         "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
                            "--system", opt.system],
-        "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system],
+        "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
+        + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
+        + (["--weights", opt.weights] if opt.weights else []),
         "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
-                          "--realtime", str(opt.realtime)]
+                          "--realtime", str(opt.realtime), "--system", opt.system]
         + ([] if opt.max_frames is None else ["--max-frames", str(opt.max_frames)]),
     }
     procs: dict[str, subprocess.Popen] = {}

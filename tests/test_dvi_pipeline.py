@@ -68,3 +68,23 @@ def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
                         str(tmp_path / "x"), "--weights", str(weights), "--sequential"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "mono-imu" in r.stderr
+
+
+def _cli_run(seq_dir, weights, out, *extra):
+    return subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--sensors",
+                           "mono-imu", "--weights", str(weights), "--max-frames", "20", "--window", "5",
+                           "--iterations", "2", "--out", str(out), "--json", *extra],
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path):
+    seq_dir, weights = sequence
+    r_seq = _cli_run(seq_dir, weights, tmp_path / "seq", "--sequential")
+    assert r_seq.returncode == 0, r_seq.stderr
+    r_proc = _cli_run(seq_dir, weights, tmp_path / "proc")
+    assert r_proc.returncode == 0, r_proc.stderr
+    a, b = read_tum(tmp_path / "seq" / "trajectory.tum"), read_tum(tmp_path / "proc" / "trajectory.tum")
+    assert len(a.t) == len(b.t) == 20
+    assert np.allclose(a.t, b.t) and np.allclose(a.T, b.T, atol=1e-6)  # same packets, same answers
+    for name in ("player", "frontend", "backend"):
+        assert (tmp_path / "proc" / f"process_{name}.json").is_file()

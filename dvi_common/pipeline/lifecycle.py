@@ -144,6 +144,13 @@ class Lifecycle:
                                         f"({what})")
             time.sleep(self.poll_s)
 
+    def check_downstream(self) -> None:
+        """Raise DownstreamFailure if a consumer reported an error or died (call while awaiting its answer)."""
+        self._poll()
+        for name in self.acked:
+            if self._dead(name):
+                raise DownstreamFailure(f"{name} process died")
+
     def wait_for_credit(self, sent: int, window: int = DEFAULT_WINDOW) -> None:
         """Block until every consumer has acknowledged at least ``sent - window`` messages."""
         if all(sent - n <= window for n in self.acked.values()):

@@ -1,0 +1,79 @@
+"""Learned DVI frontend process loop: frames in; factor packets out, each answered by a backend state.
+
+The network iterations of a keyframe need the backend's estimate after the previous iteration, so the
+frontend waits for the state whose sequence number matches the packet it sent (older states are stale and
+dropped). If the backend dies or stops answering, the wait ends with a clear error instead of hanging.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from dvi_common.data.types import PinholeCamera
+from dvi_common.pipeline.lifecycle import ERROR, FINISHED, DownstreamFailure, Lifecycle
+from dvi_common.transport.base import TOPIC_FACTORS, TOPIC_FRAMES, TOPIC_STATE
+
+from .dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
+
+log = logging.getLogger(__name__)
+
+PROCESS = "frontend"
+UPSTREAM = "player"
+DOWNSTREAM = "backend"
+STATE_TIMEOUT_S = 120.0  # one backend solve; far above the seconds it takes
+
+
+def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFrontendConfig | None = None,
+                     idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0,
+                     state_timeout_s: float = STATE_TIMEOUT_S) -> dict:
+    """Process frames until the player has finished and every frame it sent is handled."""
+    fe = DviFrontend(model, camera, config)
+    life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, downstream=(DOWNSTREAM,), idle_timeout_s=idle_timeout_s)
+    frames = transport.subscribe(TOPIC_FRAMES)
+    states = transport.subscribe(TOPIC_STATE)
+    if not transport.wait_for_subscribers(TOPIC_FACTORS, 1, timeout=wait_subscribers_s):
+        raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FACTORS}' after {wait_subscribers_s:.0f} s")
+
+    def exchange(packet):
+        transport.publish(TOPIC_FACTORS, packet)
+        t_end = time.monotonic() + state_timeout_s
+        while time.monotonic() < t_end:
+            st = states.recv(timeout=life.poll_s)
+            if st is None:
+                life.check_downstream()
+                continue
+            if st.header.seq == packet.header.seq:
+                return st
+            log.debug("dropping a stale state (seq %d, waiting for %d)", st.header.seq, packet.header.seq)
+        raise DownstreamFailure(f"no state from the backend for packet {packet.header.seq} within "
+                                f"{state_timeout_s:.0f} s")
+
+    session = DviFrontendSession(fe, exchange)
+    done = keyframes = 0
+    try:
+        while not life.upstream_done(done):
+            msg = frames.recv(timeout=life.poll_s)
+            if msg is None:
+                life.check_alive()
+                continue
+            life.touch()
+            image = msg.images.get(camera.name)
+            if image is None:
+                log.error("frame %d has no image from %s: skipped", msg.frame_index, camera.name)
+            else:
+                keyframes += session.add_frame(msg.frame_index, msg.header.stamp, image)
+            done += 1
+            life.report_progress(done)
+        session.finish()
+        life.announce(FINISHED, session.sent)
+        life.wait_drained(session.sent)
+    except Exception as exc:
+        life.announce(ERROR, done, str(exc))
+        raise
+    finally:
+        frames.close()
+        states.close()
+        life.close()
+    log.info("frontend: %d frames, %d keyframes, %d packets", done, keyframes, session.sent)
+    return {"frames": done, "keyframes": keyframes, "packets": session.sent}
