@@ -17,3 +17,8 @@ train:
   lr: 1.0e-4  # batch of one clip: a lower rate than DROID's 2.5e-4 (batch 4); 2.5e-4 diverged here
   steps: 20000
   checkpoint_every: 25
+  losses:
+    # the paper's four terms (pose 10, flow 0.05, repro 0.01, metric 0.01) plus a RAFT-style term on the
+    # targets themselves: with the paper's terms alone the flow learned slowly at CPU budgets (a few
+    # thousand steps), see checkpoints/README.md
+    target_flow: 1.0

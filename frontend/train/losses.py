@@ -1,4 +1,10 @@
-"""Training losses: 10 L_pose + 0.05 L_flow + 0.01 L_repro + 0.01 L_metric (DESIGN.md section 5)."""
+"""Training losses: 10 L_pose + 0.05 L_flow + 0.01 L_repro + 0.01 L_metric (DESIGN.md section 5).
+
+``L_flow`` is DROID's: the end-point error of the correspondences *induced* by the DBA's poses and depths,
+so the network's targets are supervised only through the solver. Optionally (``target_flow`` > 0, off by
+default) the targets themselves are also supervised against the ground truth, RAFT style: on CPU budgets
+that speeds up learning the flow, which the induced loss constrains weakly across the epipolar line.
+"""
 
 from __future__ import annotations
 
@@ -20,6 +26,7 @@ class LossWeights:
     flow: float = 0.05
     repro: float = 0.01
     metric: float = 0.01
+    target_flow: float = 0.0  # auxiliary, not in the paper (see the module notes)
 
 
 def relative_pose_error(G: torch.Tensor, G_gt: torch.Tensor, ii, jj) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,8 +71,13 @@ def clip_loss(states: list[IterationState], G_gt, coords_gt, valid_gt, ii, jj, a
             fj = sample_features(app[jj], grid_to_full(st.coords))
             l_metric = ((fi - fj).abs().mean(-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         loss = wts.pose * l_pose + wts.flow * l_flow + wts.repro * l_repro + wts.metric * l_metric
+        l_target = coords_gt.new_zeros(())
+        if wts.target_flow > 0:
+            l_target = flow_epe(st.target, coords_gt, valid_gt)
+            loss = loss + wts.target_flow * l_target
         total = total + g * loss
         if k == K - 1:
             metrics = {k: float(v.detach()) for k, v in (("pose", l_pose), ("flow_epe", l_flow), ("repro", l_repro),
-                       ("metric", l_metric), ("trans_err", te.mean()), ("rot_err", re.mean()))}
+                       ("metric", l_metric), ("trans_err", te.mean()), ("rot_err", re.mean()),
+                       ("target_epe", l_target))}
     return total, metrics

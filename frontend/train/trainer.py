@@ -121,7 +121,8 @@ def load_model(path: str | Path, map_location="cpu") -> tuple[DVINet, dict]:
 class Trainer:
     """Runs one stage. Writes ``out/last.pt``, ``out/log.csv`` and ``out/loss.png``."""
 
-    LOG_FIELDS = ("step", "loss", "pose", "flow_epe", "repro", "metric", "trans_err", "rot_err", "seconds")
+    LOG_FIELDS = ("step", "loss", "pose", "flow_epe", "repro", "metric", "trans_err", "rot_err", "target_epe",
+                  "seconds")
 
     def __init__(self, out: str | Path, train_cfg: TrainConfig, net_cfg: NetConfig):
         self.out = Path(out)
@@ -182,9 +183,11 @@ class Trainer:
         if not path.is_file():
             return
         with open(path) as fh:
-            rows = list(csv.DictReader(fh))
+            reader = csv.DictReader(fh)
+            rows = list(reader)
+            header = tuple(reader.fieldnames or ())
         kept = [r for r in rows if int(r["step"]) <= step]
-        if len(kept) != len(rows):
+        if len(kept) != len(rows) or header != self.LOG_FIELDS:  # also upgrades an older log's columns
             with open(path, "w", newline="") as fh:
                 wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
                 wr.writeheader()
