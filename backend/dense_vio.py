@@ -38,6 +38,8 @@ VIS_HANDLE = 1 << 40
 """Window handle of the dense visual factor of keyframe n is VIS_HANDLE + n; IMU factors use the number
 of their first keyframe, priors are negative."""
 PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
+WEAK_PRIOR_HANDLE = -1000  # - n: visual-only keyframe n's weak prior at its starting guess
+WEAK_POSE_SIGMA = (1.0, 10.0)  # rad, m: only keeps a keyframe's pose determined before its edges arrive
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
@@ -53,6 +55,9 @@ class DenseVioConfig:
         first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
         first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
         gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases (around zero).
+        depth_rel_sigma: measured (RGB-D) inverse depth std as a fraction of its value.
+        mono_scale_rel_sigma: visual-only mono: a loose prior of the first keyframe's starting inverse depth
+            (std as a fraction of it) fixes the scale gauge, which nothing else observes.
     """
 
     window: int = 8
@@ -63,6 +68,8 @@ class DenseVioConfig:
     gyro_bias_sigma: float = 0.01
     accel_bias_sigma: float = 0.1
     depth_damping: float = DEPTH_DAMPING
+    depth_rel_sigma: float = 0.02
+    mono_scale_rel_sigma: float = 0.5
 
 
 @dataclass
@@ -74,24 +81,29 @@ class _Keyframe:
     appearance: np.ndarray | None = None
     frozen: bool = False
     imu_weight: float = 1.0  # w^u of the IMU factor from the previous keyframe to this one
+    disp_obs: np.ndarray | None = None  # (h,w) inverse-depth prior (RGB-D measurement, or the mono scale gauge)
+    disp_weight: np.ndarray | None = None  # (h,w) its information, 0 where nothing was measured
 
 
 class DenseVioBackend:
-    """Dense visual-inertial sliding window for a monocular camera and an IMU.
+    """Dense visual(-inertial) sliding window for a monocular or RGB-D camera, with or without an IMU.
 
     Args:
         camera: the network-resolution camera (K of the full-resolution images the frontend sees, T_bc).
-        imu_noise: continuous-time IMU noise; imu_rate_hz: nominal IMU rate (gap detection).
+        imu_noise: continuous-time IMU noise, or None for a visual-only window (poses only; the first pose
+            fixes the gauge, measured depth or a loose first-keyframe depth prior the scale);
+        imu_rate_hz: nominal IMU rate (gap detection).
     """
 
-    def __init__(self, camera: PinholeCamera, imu_noise: ImuNoise, imu_rate_hz: float,
+    def __init__(self, camera: PinholeCamera, imu_noise: ImuNoise | None, imu_rate_hz: float | None = None,
                  config: DenseVioConfig | None = None):
         self.cfg = config or DenseVioConfig()
         self.camera = camera
         self.T_bc = camera.T_bc
         self.intr = grid_intrinsics(camera.K)
-        self.params = preintegration_params(imu_noise)
-        self.imu = ImuBuffer(imu_rate_hz)
+        self.inertial = imu_noise is not None
+        self.params = preintegration_params(imu_noise) if self.inertial else None
+        self.imu = ImuBuffer(imu_rate_hz or 200.0)
         self.window = LmWindow(SolverOptions(window=self.cfg.window, lm_iterations=self.cfg.lm_iterations))
         self.values = gtsam.Values()
         self.active: dict[int, _Keyframe] = {}  # by keyframe number n
@@ -111,12 +123,14 @@ class DenseVioBackend:
         return self.imu.add(float(t), g, a)
 
     def add_keyframe(self, frame: int, t: float, disp: np.ndarray, appearance: np.ndarray | None = None,
-                     T_wb: np.ndarray | None = None, velocity: np.ndarray | None = None) -> int:
+                     T_wb: np.ndarray | None = None, velocity: np.ndarray | None = None,
+                     disp_obs: np.ndarray | None = None) -> int:
         """Open keyframe ``frame`` at time ``t`` with initial inverse depth ``disp`` (h,w).
 
-        The first keyframe needs ``T_wb`` (gravity-aligned, the gauge) and takes ``velocity`` (default 0);
-        later ones are predicted by IMU preintegration from the previous keyframe unless given.
-        Returns the keyframe number.
+        The first keyframe needs ``T_wb`` (gravity-aligned with an IMU, the gauge) and takes ``velocity``
+        (default 0); later ones are predicted by IMU preintegration from the previous keyframe (without an
+        IMU: by constant velocity) unless given. ``disp_obs`` (h,w) is a measured inverse depth (RGB-D; 0 or
+        NaN where unmeasured), a prior with ``depth_rel_sigma``. Returns the keyframe number.
         """
         disp = np.asarray(disp, dtype=float)
         if disp.ndim != 2 or not np.all(np.isfinite(disp)) or np.any(disp <= 0):
@@ -126,7 +140,10 @@ class DenseVioBackend:
         n = self._count
         values = gtsam.Values()
         factors: dict[int, gtsam.NonlinearFactor] = {}
-        if not self.active:
+        prior_obs, prior_w = self._depth_prior(disp, disp_obs, first=not self.active)
+        if not self.inertial:
+            self._visual_only_keyframe(n, T_wb, values, factors)
+        elif not self.active:
             if T_wb is None:
                 raise ValueError("the first keyframe needs its pose T_wb (gravity-aligned world)")
             v0 = np.zeros(3) if velocity is None else np.asarray(velocity, float)
@@ -152,10 +169,52 @@ class DenseVioBackend:
             factors[prev.n] = imu_factor(prev.n, n, pim)
         self._count += 1
         self.active[n] = _Keyframe(n, frame, float(t), disp.copy(),
-                                   None if appearance is None else np.asarray(appearance, np.float64))
+                                   None if appearance is None else np.asarray(appearance, np.float64),
+                                   disp_obs=prior_obs, disp_weight=prior_w)
         self.by_frame[frame] = n
         self._solve(n, values, factors, [])
         return n
+
+    def _depth_prior(self, disp: np.ndarray, disp_obs: np.ndarray | None, first: bool):
+        """(obs, weight) of a new keyframe's inverse-depth prior, or (None, None)."""
+        if disp_obs is not None:
+            obs = np.nan_to_num(np.asarray(disp_obs, float), nan=0.0)
+            if obs.shape != disp.shape:
+                raise DataError(f"measured inverse depth {obs.shape} does not match the grid {disp.shape}")
+            ok = obs > 0
+            w = np.where(ok, 1.0 / (self.cfg.depth_rel_sigma * np.where(ok, obs, 1.0)) ** 2, 0.0)
+            return obs, w
+        if first and not self.inertial:  # visual-only mono: the scale gauge
+            return disp.copy(), 1.0 / (self.cfg.mono_scale_rel_sigma * disp) ** 2
+        return None, None
+
+    def _visual_only_keyframe(self, n: int, T_wb: np.ndarray | None, values: gtsam.Values, factors: dict) -> None:
+        """Pose-only keyframe: the first is the gauge (identity unless given), later ones start by constant
+        velocity from the last two keyframes and carry a weak prior until their edges arrive."""
+        if not self.active:
+            T0 = np.eye(4) if T_wb is None else np.asarray(T_wb, float)
+            values.insert(X(n), gtsam.Pose3(T0))
+            rs, ts = self.cfg.first_pose_sigma
+            factors[PRIOR_POSE] = gtsam.PriorFactorPose3(X(n), gtsam.Pose3(T0), gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([rs] * 3 + [ts] * 3)))
+            return
+        guess = gtsam.Pose3(T_wb) if T_wb is not None else gtsam.Pose3(self._extrapolate(None))
+        values.insert(X(n), guess)
+        rs, ts = WEAK_POSE_SIGMA
+        factors[WEAK_PRIOR_HANDLE - n] = gtsam.PriorFactorPose3(X(n), guess, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([rs] * 3 + [ts] * 3)))
+
+    def _extrapolate(self, t: float | None) -> np.ndarray:
+        """T_wb at ``t`` (None: one keyframe interval ahead) by constant velocity from the last two keyframes."""
+        ns = sorted(self.active)
+        last = self.active[ns[-1]]
+        T_last = self.values.atPose3(X(last.n))
+        if len(ns) < 2:
+            return T_last.matrix()
+        prev = self.active[ns[-2]]
+        rel = self.values.atPose3(X(prev.n)).between(T_last)
+        frac = 1.0 if t is None else (t - last.t) / (last.t - prev.t)
+        return T_last.compose(gtsam.Pose3.Expmap(frac * gtsam.Pose3.Logmap(rel))).matrix()
 
     def apply_packet(self, packet: DenseFactorPacketPayload) -> StatePayload:
         """One backend iteration on the frontend's network output; returns the updated window state."""
@@ -192,7 +251,8 @@ class DenseVioBackend:
             data = EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float),
                             fw[es].astype(float) if use_fm else None)
             red = reduce_source(n, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
-                                self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping)
+                                self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping,
+                                kf.disp_obs, kf.disp_weight)
             f = DenseVisualFactor(red, T_wb, self.T_bc)
             gf = f.factor()
             if gf is None:
@@ -200,7 +260,7 @@ class DenseVioBackend:
                 continue
             factors[VIS_HANDLE + n] = gf
             dense[n] = f
-        if packet.imu_weight is not None:
+        if packet.imu_weight is not None and self.inertial:
             factors.update(self._reweighted_imu(ii, jj, np.asarray(packet.imu_weight, float)))
         self._solve(self._latest().n, gtsam.Values(), factors, remove)
         for n, f in dense.items():
@@ -228,16 +288,20 @@ class DenseVioBackend:
         if packet.new_keyframe is not None:
             t = float(packet.new_keyframe_t)
             depth = np.asarray(packet.new_keyframe_depth, float)
-            if not self.active:
-                self.add_keyframe(int(packet.new_keyframe), t, depth, T_wb=self.levelled_pose(t), velocity=np.zeros(3))
+            obs = packet.observed_depth
+            if not self.active and self.inertial:
+                self.add_keyframe(int(packet.new_keyframe), t, depth, T_wb=self.levelled_pose(t), velocity=np.zeros(3),
+                                  disp_obs=obs)
             else:
-                self.add_keyframe(int(packet.new_keyframe), t, depth)
+                self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs)
         if len(packet.ii):
             return self.apply_packet(packet), poses
         return self.state(packet.header.stamp), poses
 
     def imu_needed(self, packet: DenseFactorPacketPayload) -> float:
         """Time up to which IMU samples must be buffered before :meth:`handle` can process ``packet``."""
+        if not self.inertial:
+            return -np.inf
         t = max([float(x) for x in packet.pose_times] if packet.pose_times is not None else [], default=-np.inf)
         if packet.new_keyframe is not None:
             t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else LEVELLING_HALF_WINDOW_S))
@@ -269,12 +333,17 @@ class DenseVioBackend:
     def state(self, stamp: float = 0.0) -> StatePayload:
         """The window's keyframes (oldest first) with poses, velocities, biases and inverse depths."""
         kfs = [self.active[n] for n in sorted(self.active)]
-        biases = [self.values.atConstantBias(B(k.n)) for k in kfs]
+        K = len(kfs)
+        if self.inertial:
+            biases = [self.values.atConstantBias(B(k.n)) for k in kfs]
+            vel = np.stack([self.values.atVector(V(k.n)) for k in kfs])
+            bg, ba = np.stack([b.gyroscope() for b in biases]), np.stack([b.accelerometer() for b in biases])
+        else:  # visual-only: no velocity or bias states
+            vel = bg = ba = np.zeros((K, 3))
         return StatePayload(
             Header("state", self.packets, stamp), np.array([k.frame for k in kfs], np.int64),
             np.array([k.t for k in kfs]), np.stack([self.values.atPose3(X(k.n)).matrix() for k in kfs]),
-            np.stack([self.values.atVector(V(k.n)) for k in kfs]), np.stack([b.gyroscope() for b in biases]),
-            np.stack([b.accelerometer() for b in biases]), {k.frame: k.disp.astype(np.float32) for k in kfs})
+            vel, bg, ba, {k.frame: k.disp.astype(np.float32) for k in kfs})
 
     def predict_pose(self, t: float) -> np.ndarray | None:
         """(4,4) T_wb at time ``t`` after the newest keyframe, by IMU propagation from its estimate (None
@@ -284,6 +353,8 @@ class DenseVioBackend:
         last = self._latest()
         if t <= last.t:
             return self.values.atPose3(X(last.n)).matrix() if t == last.t else None
+        if not self.inertial:
+            return self._extrapolate(t)
         if self.imu.t_last < t - MAX_EXTRAPOLATION_S:
             return None
         pim = self._preintegrate(last, t, 1.0)

@@ -158,7 +158,8 @@ class ReducedSystem:
 def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, intr: np.ndarray,
                   targets: list[int], data: EdgeData, feats: dict[int, np.ndarray] | None = None,
                   fm_scale: float = 0.0, fixed: frozenset[int] | set[int] = frozenset(),
-                  depth_damping: float = DEPTH_DAMPING) -> ReducedSystem:
+                  depth_damping: float = DEPTH_DAMPING, disp_obs: np.ndarray | None = None,
+                  disp_weight: np.ndarray | None = None) -> ReducedSystem:
     """Linearise every edge (source -> j in ``targets``) and eliminate the source's inverse depth.
 
     Args:
@@ -166,6 +167,8 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         intr: (4,) grid intrinsics; data: the edges' targets / weights in the order of ``targets``.
         feats: keyframe -> (C,H,W) appearance features (needed when ``fm_scale`` > 0 and w^f is given).
         fixed: keyframes whose poses are held (conditioned on, not variables).
+        disp_obs, disp_weight: (h,w) measured inverse depth (RGB-D) and its information (0: not measured):
+            prior rows ``disp_obs - d`` on the source's depth, which the Schur complement folds in.
     """
     h, w = disp.shape
     P = h * w
@@ -213,6 +216,12 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
             E[ca:ca + 6] += np.einsum("pki,pk->ip", WJa, Jz_e)
             for cb, Jb in blocks:
                 H[ca:ca + 6, cb:cb + 6] += np.einsum("pki,pkj->ij", WJa, Jb)
+    if disp_obs is not None:
+        r_d = (disp_obs - disp).reshape(P)
+        w_d = np.asarray(disp_weight, float).reshape(P)
+        C += w_d
+        wz += w_d * r_d
+        cost += 0.5 * float((w_d * r_d * r_d).sum())
     C = C + depth_damping
     S = H - (E / C) @ E.T
     y = v - E @ (wz / C)

@@ -282,7 +282,8 @@ class LmWindow(_WindowBase):
         for f in self._marginals:
             (involved.add(f) if set(f.keys()) & mk else keep.append(f))
         linear = involved.linearize(self._values)
-        _, remaining = linear.eliminatePartialMultifrontal(sorted(mk))
+        present = set(involved.keys())  # a visual-only window has no V / B keys
+        _, remaining = linear.eliminatePartialMultifrontal(sorted(k for k in mk if k in present))
         for i in range(remaining.size()):
             g = remaining.at(i)
             if g is not None and len(g.keys()) > 0:

@@ -109,6 +109,7 @@ class DenseFactorPacketPayload:
             depth) the backend opens before applying the edges (a new keyframe's first packet has no edges).
         pose_times: optional (F,) times of the non-keyframes since the previous packet (the backend writes
             their IMU-propagated poses).
+        observed_depth: optional (h,w) measured inverse depth of the new keyframe (RGB-D; 0 where none).
     """
 
     header: Header
@@ -124,3 +125,4 @@ class DenseFactorPacketPayload:
     new_keyframe_t: float = 0.0
     new_keyframe_depth: np.ndarray | None = None
     pose_times: np.ndarray | None = None
+    observed_depth: np.ndarray | None = None

@@ -152,7 +152,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .run import RunFailed, RunOptions, evaluate_run, launch, run_sequential
 
     if args.system == "dvi":
+        args.sensors = args.sensors or "mono-imu"
         return _run_dvi(args)
+    args.sensors = args.sensors or "stereo-imu"
+    if args.sensors not in ("stereo-imu", "mono-imu"):
+        raise DataError(f"the classic system runs stereo-imu or mono-imu (got {args.sensors})", args.dataset)
     resolution = args.resolution or CLASSIC_RESOLUTION
     opt = RunOptions(system=args.system, sensors=args.sensors, solver=args.solver, window=args.window,
                      resolution=resolution, timeout_s=args.timeout, max_frames=args.max_frames,
@@ -195,19 +199,19 @@ def _run_dvi(args: argparse.Namespace) -> int:
     from .dvi_run import load_network, run_dvi_sequential
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
-    if args.sensors != "mono-imu":
-        raise DataError("the dvi system runs mono-imu (stereo is not implemented yet): pass --sensors mono-imu",
+    if args.sensors == "stereo-imu":
+        raise DataError("the dvi system runs mono-imu, mono, rgbd or rgbd-imu (stereo is not implemented yet)",
                         args.dataset)
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
                                      train_cfg.get("height", DVI_RESOLUTION[1]))
     seq = open_sequence(args.dataset, stereo=False, resolution=resolution)
-    if seq.imu is None or seq.imu_noise is None:
-        raise DataError("the dvi system needs IMU data and its noise parameters (imu0/sensor.yaml)", args.dataset)
+    if args.sensors.endswith("imu") and (seq.imu is None or seq.imu_noise is None):
+        raise DataError(f"--sensors {args.sensors} needs IMU data and its noise parameters", args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
-    opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", window=args.window, resolution=resolution,
+    opt = RunOptions(system="dvi", sensors=args.sensors, solver="lm", window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations)
     for sig in (signal.SIGTERM, signal.SIGHUP):
@@ -215,7 +219,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     try:
         if args.sequential:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
-                                        max_frames=args.max_frames)
+                                        max_frames=args.max_frames, sensors=args.sensors)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -231,7 +235,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
         print(json.dumps(metrics))
     else:
         ate = metrics.get("ate_rmse")
-        print(f"dvi mono-imu: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
+        print(f"dvi {args.sensors}: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
               f"ATE {'n/a' if ate is None else f'{ate:.4f} m'}, RTF {metrics['rtf']}; outputs in {out}")
     return 0
 
@@ -291,7 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="classic (KLT + smart factors) or dvi (learned frontend + dense GTSAM factors)")
     r.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
     r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
-    r.add_argument("--sensors", choices=["stereo-imu", "mono-imu"], default="stereo-imu")
+    r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu"], default=None,
+                   help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | mono | rgbd | rgbd-imu")
     r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
     r.add_argument("--resolution", type=_resolution, default=None,

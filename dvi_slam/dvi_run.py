@@ -50,22 +50,24 @@ def backend_config(window: int = 8):
 
 
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
-                       max_frames: int | None = None, onnx_dir: str | None = None) -> dict:
-    """Run the learned system on an open mono+IMU sequence (at the network's resolution)."""
+                       max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu") -> dict:
+    """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
+    mono, rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
     from dvi_common.pipeline.player import imu_index_after
     from dvi_common.transport import codec
     from frontend.dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
 
-    if seq.imu is None or seq.imu_noise is None:
-        raise DataError("the DVI system needs IMU data and its noise parameters", seq.name)
+    inertial, rgbd = sensors.endswith("imu"), sensors.startswith("rgbd")
+    if inertial and (seq.imu is None or seq.imu_noise is None):
+        raise DataError("the DVI system needs IMU data and its noise parameters for --sensors " + sensors, seq.name)
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir)
     cam = seq.camera
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations))
-    rate = 1.0 / float(np.median(np.diff(seq.imu.t)))
-    be = DenseVioBackend(cam, seq.imu_noise, rate, backend_config(window))
+    rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
+    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window))
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
@@ -73,10 +75,11 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
         def exchange(packet):
             nonlocal k_imu
             packet = codec.decode(DenseFactorPacketPayload, codec.encode(packet))
-            k_end = imu_index_after(seq.imu, be.imu_needed(packet))
-            for k in range(k_imu, k_end):  # what the player would have sent by then
-                be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k])
-            k_imu = max(k_imu, k_end)
+            if inertial:
+                k_end = imu_index_after(seq.imu, be.imu_needed(packet))
+                for k in range(k_imu, k_end):  # what the player would have sent by then
+                    be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k])
+                k_imu = max(k_imu, k_end)
             state, poses = be.handle(packet)
             for t, T in poses:
                 writer.write(t, T)
@@ -87,11 +90,13 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
         for i in range(n):
             t = float(seq.frame_times[i])
             try:
-                image = seq.frame(i).images[cam.name]
+                f = seq.frame(i)
             except DataError as exc:
                 log.error("skipping frame %d: %s", i, exc)
                 continue
-            keyframes += session.add_frame(i, t, image)
+            if rgbd and f.depth is None:
+                raise DataError(f"frame {i} has no depth map (--sensors {sensors} needs RGB-D data)", seq.name)
+            keyframes += session.add_frame(i, t, f.images[cam.name], f.depth if rgbd else None)
         session.finish()
         for t, T in be.flush():
             writer.write(t, T)

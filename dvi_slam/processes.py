@@ -18,7 +18,9 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 
-SENSORS = ("stereo-imu", "mono-imu")
+SENSORS = ("stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu")
+CLASSIC_SENSORS = ("stereo-imu", "mono-imu")
+DVI_SENSORS = ("mono-imu", "mono", "rgbd", "rgbd-imu")
 SYSTEMS = ("classic", "dvi")
 DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 PROCESS_REPORT = "process_{}.json"
@@ -47,6 +49,11 @@ def common_parser(prog: str) -> argparse.ArgumentParser:
     p.add_argument("--die-with-parent", action="store_true", help="exit when the starting process dies")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def _check_sensors(args, supported: tuple[str, ...]) -> None:
+    if args.sensors not in supported:
+        raise DataError(f"the {args.system} system supports --sensors {', '.join(supported)} (got {args.sensors})")
 
 
 def _open(args):
@@ -143,9 +150,11 @@ def main_frontend(argv=None) -> int:
 
             from .dvi_run import load_network
 
+            _check_sensors(args, DVI_SENSORS)
             model, _ = load_network(args.weights)
             return run_dvi_frontend(transport, model, seq.camera, DviFrontendConfig(iterations=args.iterations),
-                                    idle_timeout_s=args.idle_timeout)
+                                    idle_timeout_s=args.idle_timeout, use_depth=args.sensors.startswith("rgbd"))
+        _check_sensors(args, CLASSIC_SENSORS)
         from frontend.classic_node import run_classic_frontend
 
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
@@ -161,7 +170,8 @@ def main_backend(argv=None) -> int:
         p.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
 
     def run(args, seq, transport):
-        if seq.imu is None or seq.imu_noise is None:
+        inertial = args.sensors.endswith("imu")
+        if inertial and (seq.imu is None or seq.imu_noise is None):
             raise DataError(f"the {args.system} VIO backend needs IMU data and its noise parameters", args.dataset)
         if not args.out:
             raise DataError("dvi-backend needs --out for the trajectory")
@@ -172,9 +182,12 @@ def main_backend(argv=None) -> int:
 
             from .dvi_run import backend_config
 
-            rate = 1.0 / float(np.median(np.diff(seq.imu.t)))
-            return run_dvi_backend(transport, seq.camera, seq.imu_noise, rate, args.out, backend_config(args.window),
+            _check_sensors(args, DVI_SENSORS)
+            noise = seq.imu_noise if inertial else None
+            rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
+            return run_dvi_backend(transport, seq.camera, noise, rate, args.out, backend_config(args.window),
                                    idle_timeout_s=args.idle_timeout)
+        _check_sensors(args, CLASSIC_SENSORS)
         from backend.classic_node import run_classic_backend
 
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]

@@ -122,10 +122,12 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
 
 def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
              n_fixed: int, target=None, weight=None, feats=None, fweight=None,
-             settings: DbaSettings | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+             settings: DbaSettings | None = None, disp_obs=None, disp_weight=None) -> tuple[torch.Tensor, torch.Tensor]:
     """One damped Gauss-Newton step on poses and inverse depths; returns the updated (G, disps).
 
     Poses ``0 .. n_fixed-1`` are held fixed (the gauge: first two poses fixed to ground truth in training).
+    ``disp_obs`` (N,h,w) measured inverse depths (RGB-D) with information ``disp_weight`` (N,h,w) (0 where
+    nothing was measured) add the prior rows ``disp_obs - d``.
     """
     s = settings or DbaSettings()
     N, h, w = disps.shape
@@ -152,6 +154,9 @@ def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch
     Eb = zeros(N, N, 6, P).index_put((ii, ii), Ei, accumulate=True).index_put((jj, ii), Ej, accumulate=True)
     C = zeros(N, P).index_put((ii,), Cz, accumulate=True) + s.eta
     wv = zeros(N, P).index_put((ii,), wz, accumulate=True)
+    if disp_obs is not None:
+        C = C + disp_weight.reshape(N, P)
+        wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
 
     nf = N - n_fixed
     Hf = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
@@ -244,7 +249,7 @@ def _imu_linearisation(G, vel, bias, imu: ImuTerms, n_fixed: int):
 
 
 def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, target=None, weight=None,
-                feats=None, fweight=None, settings: DbaSettings | None = None):
+                feats=None, fweight=None, settings: DbaSettings | None = None, disp_obs=None, disp_weight=None):
     """One damped Gauss-Newton step over poses, velocities (N,3), biases (N,6) and inverse depths.
 
     Same visual residuals as :func:`dba_step`, plus the preintegrated IMU residual between consecutive
@@ -270,6 +275,9 @@ def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, 
     Eb = Eb.index_put((jj, ii), torch.einsum("epki,epk->eip", WJj, Jz), accumulate=True)
     C = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * Jz).sum(-1), accumulate=True) + s.eta
     wv = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * r).sum(-1), accumulate=True)
+    if disp_obs is not None:  # RGB-D inverse-depth prior rows, as in dba_step
+        C = C + disp_weight.reshape(N, P)
+        wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
     dim = 6 * nf + 9 * N
     Hfull = G.new_zeros(dim, dim)
     Hfull[: 6 * nf, : 6 * nf] = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)

@@ -182,6 +182,19 @@ class DviFrontend:
         return np.full((self.h, self.w), DISP_INIT)
 
 
+def grid_inverse_depth(depth: np.ndarray, stride: int = ENCODER_STRIDE, min_valid: float = 0.5) -> np.ndarray:
+    """(H,W) metric depth (0 / NaN = unknown) -> (H/stride, W/stride) mean inverse depth of the valid pixels per
+    cell; 0 where fewer than ``min_valid`` of a cell's pixels are valid."""
+    d = np.asarray(depth, np.float64)
+    H, W = d.shape
+    ok = np.isfinite(d) & (d > 0)
+    inv = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
+    h, w = H // stride, W // stride
+    num = inv[:h * stride, :w * stride].reshape(h, stride, w, stride).sum((1, 3))
+    cnt = ok[:h * stride, :w * stride].reshape(h, stride, w, stride).sum((1, 3))
+    return np.where(cnt >= min_valid * stride * stride, num / np.maximum(cnt, 1), 0.0)
+
+
 class DviFrontendSession:
     """Frames in, factor packets out, one backend state back per packet (request / response).
 
@@ -198,12 +211,13 @@ class DviFrontendSession:
         self.state: StatePayload | None = None
         self.sent = 0
 
-    def add_frame(self, frame: int, t: float, image: np.ndarray) -> bool:
-        """Process one frame; returns True if it became a keyframe."""
+    def add_frame(self, frame: int, t: float, image: np.ndarray, depth: np.ndarray | None = None) -> bool:
+        """Process one frame (``depth``: (H,W) metres from an RGB-D sensor, or None); True if it became a keyframe."""
         if not self.fe.add_frame(frame, t, image):
             self.pending.append(float(t))
             return False
-        self.state = self._send(self._control_packet(t, new_keyframe=frame))
+        observed = None if depth is None else grid_inverse_depth(depth)
+        self.state = self._send(self._control_packet(t, new_keyframe=frame, observed=observed))
         for it in range(self.fe.cfg.iterations):
             packet = self.fe.iterate(self.state, it)
             if packet is None:
@@ -223,14 +237,21 @@ class DviFrontendSession:
         last = self.state.depths[int(self.state.frame_indices[-1])]
         return np.full(last.shape, float(np.median(last)))
 
-    def _control_packet(self, t: float, new_keyframe: int | None = None) -> DenseFactorPacketPayload:
+    def _control_packet(self, t: float, new_keyframe: int | None = None,
+                        observed: np.ndarray | None = None) -> DenseFactorPacketPayload:
         h, w = self.fe.h, self.fe.w
         pkt = DenseFactorPacketPayload(Header("factors", 0, float(t)), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
                                        np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32),
                                        pose_times=np.asarray(self.pending, np.float64))
         if new_keyframe is not None:
             pkt.new_keyframe, pkt.new_keyframe_t = int(new_keyframe), float(t)
-            pkt.new_keyframe_depth = self._initial_depth().astype(np.float32)
+            init = self._initial_depth()
+            if observed is not None:  # RGB-D: start from the measurement where there is one
+                if np.any(observed > 0) and self.state is None:
+                    init = np.full(init.shape, float(np.median(observed[observed > 0])))
+                init = np.where(observed > 0, observed, init)
+                pkt.observed_depth = observed.astype(np.float32)
+            pkt.new_keyframe_depth = init.astype(np.float32)
         self.pending = []
         return pkt
 

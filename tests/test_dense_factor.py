@@ -267,3 +267,34 @@ def test_reduced_system_is_positive_semidefinite(fixed):
                         EdgeData(tgt[e], wr[e], wf[e]), {k: feats[k] for k in range(len(G))}, 0.5, fixed)
     assert red.keys == [k for k in [1] + list(jj[e]) if k not in fixed]
     assert np.linalg.eigvalsh(red.S).min() > -1e-8 * np.abs(red.S).max()
+
+
+def test_rgbd_depth_prior_matches_torch_mirror():
+    """Measured inverse depth (RGB-D) as prior rows: GTSAM step == dba_step with disp_obs / disp_weight."""
+    G, disps, intr, ii, jj, tgt, wr, wf, feats = _problem(seed=13, n=4)
+    T_bc = _T_bc()
+    rng = np.random.default_rng(14)
+    obs = disps * rng.uniform(0.9, 1.1, disps.shape)
+    w_d = np.where(rng.random(disps.shape) < 0.8, 1.0 / (0.02 * obs) ** 2, 0.0)  # 20 % of the cells unmeasured
+    n_fixed = 1
+    T_cw = {k: G[k] for k in range(len(G))}
+    T_wb = {k: np.linalg.inv(G[k]) @ np.linalg.inv(T_bc) for k in range(len(G))}
+    graph, values, facs = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+    for s in range(len(G)):
+        e = np.nonzero(ii == s)[0]
+        red = reduce_source(s, T_cw, disps[s], intr, list(jj[e]), EdgeData(tgt[e], wr[e], None), None, 0.0,
+                            frozenset(range(n_fixed)), UNDAMPED.eta, obs[s], w_d[s])
+        facs.append(DenseVisualFactor(red, T_wb, T_bc))
+        graph.add(facs[-1].factor())
+    for k in range(n_fixed, len(G)):
+        values.insert(X(k), gtsam.Pose3(T_wb[k]))
+    new = _gn_step(graph, values)
+    G_t, d_t = dba_step(_t(G), _t(disps), _t(intr), _t(ii).long(), _t(jj).long(), n_fixed, _t(tgt), _t(wr),
+                        settings=UNDAMPED, disp_obs=_t(obs), disp_weight=_t(w_d))
+    for k in range(n_fixed, len(G)):
+        assert np.allclose(np.linalg.inv(new.atPose3(X(k)).matrix() @ T_bc), G_t[k].numpy(), atol=1e-8)
+    for s, f in enumerate(facs):
+        d = f.depth_update(new, disps[s])
+        assert np.allclose(d, d_t[s].numpy(), atol=1e-8)
+        measured = w_d[s] > 0  # the prior pulls measured cells to their observation
+        assert np.median(np.abs(d - obs[s])[measured]) < np.median(np.abs(disps[s] - obs[s])[measured])

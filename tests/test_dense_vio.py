@@ -126,3 +126,24 @@ def test_imu_weight_rebuilds_factors_and_bad_input_is_refused():
     with pytest.raises(DataError, match="non-finite"):
         be.apply_packet(bad)
     assert not be.add_imu(w.times[1], [np.nan, 0, 0], [0, 0, 9.8])
+
+
+def test_visual_only_rgbd_window_recovers_metric_poses():
+    """No IMU: measured inverse depth gives the scale, the first pose the gauge (constant-velocity starts)."""
+    w = _World(seed=6, n=10)
+    be = DenseVioBackend(w.cam, None, config=DenseVioConfig(window=5))
+    rng = np.random.default_rng(2)
+    T0 = w.T_wb[0]
+    for k, t in enumerate(w.times):
+        obs = w.disp[k] * rng.uniform(0.98, 1.02, w.disp[k].shape)  # a depth sensor with 2 % noise
+        obs[rng.random(obs.shape) < 0.2] = 0.0  # and holes
+        be.add_keyframe(k, t, np.where(obs > 0, obs, DISP_INIT), T_wb=T0 if k == 0 else None, disp_obs=obs)
+        frames = [int(f) for f in be.state().frame_indices]
+        if len(frames) > 1:
+            for it in range(3):
+                be.apply_packet(w.packet(frames, rng, seq=k * 10 + it))
+    traj = be.keyframe_trajectory()
+    err = np.linalg.norm(traj.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
+    assert err.max() < 0.05, err  # metres, no scale alignment (64x48 images, 0.05 px target noise, no IMU)
+    assert np.allclose(be.state().velocities, 0.0)  # no inertial states
+    assert be.predict_pose(w.times[-1] + 0.1) is not None  # constant-velocity extrapolation

@@ -88,3 +88,12 @@ def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path)
     assert np.allclose(a.t, b.t) and np.allclose(a.T, b.T, atol=1e-6)  # same packets, same answers
     for name in ("player", "frontend", "backend"):
         assert (tmp_path / "proc" / f"process_{name}.json").is_file()
+
+
+@pytest.mark.parametrize("sensors", ["mono", "rgbd", "rgbd-imu"])
+def test_other_sensor_setups_run(sequence, tmp_path, sensors):
+    seq_dir, weights = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    run_dvi_sequential(seq, tmp_path / sensors, str(weights), window=4, iterations=1, max_frames=12, sensors=sensors)
+    traj = read_tum(tmp_path / sensors / "trajectory.tum")
+    assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))

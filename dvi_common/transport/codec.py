@@ -229,6 +229,8 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
         array_to_proto(p.new_keyframe_depth, m.new_keyframe_depth)
     if p.pose_times is not None:
         array_to_proto(p.pose_times, m.pose_times)
+    if p.observed_depth is not None:
+        array_to_proto(p.observed_depth, m.observed_depth)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -239,7 +241,10 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         "target": (p.target, ("E", "h", "w", 2)), "weight": (p.weight, ("E", "h", "w", 2)),
         "feature_weight": (fw, fw_spec), "imu_weight": (p.imu_weight, ("E",)),
         "new_keyframe_depth": (p.new_keyframe_depth, ("h", "w")), "pose_times": (p.pose_times, ("F",)),
+        "observed_depth": (p.observed_depth, ("h", "w")),
     })
+    if p.observed_depth is not None and p.new_keyframe is None:
+        raise InvalidPayload("observed_depth belongs to a new keyframe")
     if (p.new_keyframe is None) != (p.new_keyframe_depth is None):
         raise InvalidPayload("new_keyframe and new_keyframe_depth come together")
     _check_integer("ii", p.ii)
@@ -263,6 +268,7 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         new_keyframe_t=float(m.new_keyframe_t),
         new_keyframe_depth=_optional(m, "new_keyframe_depth"),
         pose_times=_optional(m, "pose_times"),
+        observed_depth=_optional(m, "observed_depth"),
     )
     _factors_check(p)
     return p
