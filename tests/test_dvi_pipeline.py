@@ -65,9 +65,13 @@ def test_frontend_graph_edges_and_forgetting(sequence):
 def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
     seq_dir, weights = sequence
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--out",
-                        str(tmp_path / "x"), "--weights", str(weights), "--sequential"],
+                        str(tmp_path / "x"), "--weights", str(weights), "--sequential", "--sensors", "stereo-imu"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "mono-imu" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "classic", "--out",
+                        str(tmp_path / "y"), "--sequential", "--sensors", "rgbd"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "stereo-imu or mono-imu" in r.stderr
 
 
 def _cli_run(seq_dir, weights, out, *extra):
