@@ -120,6 +120,18 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    """Export a checkpoint's encoders and update operator to ONNX (for ``run --system dvi --onnx DIR``)."""
+    from frontend.onnx_runtime import export_onnx
+    from frontend.train.trainer import load_model
+
+    model, ck = load_model(args.weights)
+    tc = ck.get("train_config", {})
+    enc, upd = export_onnx(model, args.out, tc.get("height", DVI_RESOLUTION[1]), tc.get("width", DVI_RESOLUTION[0]))
+    print(f"wrote {enc} and {upd}")
+    return 0
+
+
 def cmd_confidence(args: argparse.Namespace) -> int:
     import torch
 
@@ -213,13 +225,13 @@ def _run_dvi(args: argparse.Namespace) -> int:
     out = Path(args.out)
     opt = RunOptions(system="dvi", sensors=args.sensors, solver="lm", window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
-                     weights=args.weights, iterations=args.iterations)
+                     weights=args.weights, iterations=args.iterations, onnx=args.onnx)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
         if args.sequential:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
-                                        max_frames=args.max_frames, sensors=args.sensors)
+                                        max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -294,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--system", choices=["classic", "dvi"], default="classic",
                    help="classic (KLT + smart factors) or dvi (learned frontend + dense GTSAM factors)")
     r.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
+    r.add_argument("--onnx", default=None, help="dvi: run the network on onnxruntime from this export folder "
+                                                "(dvi-slam export-onnx; --weights still gives its config)")
     r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
     r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu"], default=None,
                    help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | mono | rgbd | rgbd-imu")
@@ -334,6 +348,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--edge-radius", type=int, default=None,
                    help="clip graph: edges between frames at most this far apart (default: as trained)")
     c.set_defaults(func=cmd_eval_clips)
+
+    x = sub.add_parser("export-onnx", help="export a checkpoint's encoders and update operator to ONNX")
+    x.add_argument("--weights", required=True)
+    x.add_argument("--out", required=True, help="folder for encoder.onnx and update.onnx")
+    x.set_defaults(func=cmd_export_onnx)
 
     v = sub.add_parser("confidence", help="w^r / w^f maps per iteration and their mean against iteration")
     v.add_argument("dataset", help="dataset folder, or 'synthetic'")

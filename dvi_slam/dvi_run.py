@@ -29,6 +29,8 @@ def load_network(weights: str | None, onnx_dir: str | None = None):
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
+    if weights is None and onnx_dir:
+        raise DataError("--onnx needs --weights too (the checkpoint holds the network's configuration)")
     if weights is None:
         log.warning("no --weights: running an untrained network (results are meaningless)")
         torch.manual_seed(0)

@@ -142,6 +142,7 @@ def main_frontend(argv=None) -> int:
         p.add_argument("--system", choices=SYSTEMS, default="classic")
         p.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
         p.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
+        p.add_argument("--onnx", default=None, help="dvi: onnxruntime export folder (dvi-slam export-onnx)")
 
     def run(args, seq, transport):
         if args.system == "dvi":
@@ -151,7 +152,7 @@ def main_frontend(argv=None) -> int:
             from .dvi_run import load_network
 
             _check_sensors(args, DVI_SENSORS)
-            model, _ = load_network(args.weights)
+            model, _ = load_network(args.weights, args.onnx)
             return run_dvi_frontend(transport, model, seq.camera, DviFrontendConfig(iterations=args.iterations),
                                     idle_timeout_s=args.idle_timeout, use_depth=args.sensors.startswith("rgbd"))
         _check_sensors(args, CLASSIC_SENSORS)

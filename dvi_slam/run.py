@@ -57,6 +57,7 @@ class RunOptions:
     max_frames: int | None = None
     weights: str | None = None  # dvi: network checkpoint
     iterations: int = 4  # dvi: network + backend iterations per keyframe
+    onnx: str | None = None  # dvi: onnxruntime export folder
 
 
 def _free_ports(n: int) -> list[int]:
@@ -91,7 +92,8 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
                            "--system", opt.system],
         "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
-        + (["--weights", opt.weights] if opt.weights else []),
+        + (["--weights", opt.weights] if opt.weights else [])
+        + (["--onnx", opt.onnx] if opt.onnx else []),
         "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
                           "--realtime", str(opt.realtime), "--system", opt.system]
         + ([] if opt.max_frames is None else ["--max-frames", str(opt.max_frames)]),

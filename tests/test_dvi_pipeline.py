@@ -101,3 +101,17 @@ def test_other_sensor_setups_run(sequence, tmp_path, sensors):
     run_dvi_sequential(seq, tmp_path / sensors, str(weights), window=4, iterations=1, max_frames=12, sensors=sensors)
     traj = read_tum(tmp_path / sensors / "trajectory.tum")
     assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
+
+
+def test_onnxruntime_frontend_matches_torch(sequence, tmp_path):
+    seq_dir, weights = sequence
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "export-onnx", "--weights", str(weights), "--out",
+                        str(tmp_path / "onnx")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    run_dvi_sequential(seq, tmp_path / "torch", str(weights), window=4, iterations=2, max_frames=12)
+    run_dvi_sequential(seq, tmp_path / "ort", str(weights), window=4, iterations=2, max_frames=12,
+                       onnx_dir=str(tmp_path / "onnx"))
+    a, b = read_tum(tmp_path / "torch" / "trajectory.tum"), read_tum(tmp_path / "ort" / "trajectory.tum")
+    assert len(a.t) == len(b.t) == 12
+    assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 1e-3  # network outputs agree to ~1e-4
