@@ -115,3 +115,43 @@ def test_onnxruntime_frontend_matches_torch(sequence, tmp_path):
     a, b = read_tum(tmp_path / "torch" / "trajectory.tum"), read_tum(tmp_path / "ort" / "trajectory.tum")
     assert len(a.t) == len(b.t) == 12
     assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 1e-3  # network outputs agree to ~1e-4
+
+
+def test_dead_backend_stops_the_frontend(sequence, tmp_path):
+    import os
+    import signal
+    import time
+
+    from dvi_common.transport import free_port
+
+    seq_dir, weights = sequence
+    ns = f"dvikill-{os.getpid()}"
+    ep = [f"tcp/127.0.0.1:{free_port()}" for _ in range(3)]
+    common = [str(seq_dir), "--namespace", ns, "--out", str(tmp_path), "--idle-timeout", "20", "--system", "dvi",
+              "--sensors", "mono-imu", "--resolution", "64x48"]
+    mod = [sys.executable, "-m", "dvi_slam.processes"]
+    be = subprocess.Popen(mod + ["backend", *common, "--listen", ep[0]], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    fe = subprocess.Popen(mod + ["frontend", *common, "--listen", ep[1], "--connect", ep[0], "--weights", str(weights)],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pl = subprocess.Popen(mod + ["player", *common, "--listen", ep[2], "--connect", ep[0], "--connect", ep[1],
+                                 "--realtime", "0.2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        traj_file = tmp_path / "trajectory.tum"
+        deadline = time.time() + 120
+        while time.time() < deadline and (not traj_file.is_file() or traj_file.read_text().count("\n") < 3):
+            time.sleep(0.2)
+        assert traj_file.is_file(), "backend wrote no trajectory"
+        be.send_signal(signal.SIGKILL)
+        t_kill = time.time()
+        assert pl.poll() is None, "the run ended before the kill: the test would prove nothing"
+        code = fe.wait(timeout=60)
+        noticed = time.time() - t_kill
+        assert code != 0 and noticed < 15.0
+        assert "backend process died" in fe.stdout.read()
+        assert len(read_tum(traj_file).t) >= 2  # what was written stays valid
+    finally:
+        for p in (be, fe, pl):
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=10)
