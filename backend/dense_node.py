@@ -21,6 +21,7 @@ PROCESS = "backend"
 UPSTREAM = "frontend"
 TRAJECTORY_FILE = "trajectory.tum"
 KEYFRAMES_FILE = "keyframes.tum"
+GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 IMU_WAIT_S = 10.0  # how long a packet waits for the IMU samples it needs (the player sends them first)
 
 
@@ -70,6 +71,8 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
         keyframes = be.keyframe_trajectory() if be.active or be.done else None
         if keyframes is not None:
             write_tum(out / KEYFRAMES_FILE, keyframes)
+        if (glob := be.global_trajectory()) is not None:
+            write_tum(out / GLOBAL_FILE, glob)
         life.announce(FINISHED, handled)
     except Exception as exc:
         life.announce(ERROR, handled, str(exc))

@@ -30,7 +30,7 @@ from .dense_factor import DenseVisualFactor
 from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_source
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
-from .window_solvers import LmWindow, SolverOptions
+from .window_solvers import LmWindow, SolverOptions, copy_state
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,7 @@ WEAK_PRIOR_HANDLE = -1000  # - n: visual-only keyframe n's weak prior at its sta
 WEAK_POSE_SIGMA = (1.0, 10.0)  # rad, m: only keeps a keyframe's pose determined before its edges arrive
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
+GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
@@ -112,6 +113,10 @@ class DenseVioBackend:
         self._count = 0
         self.packets = 0
         self._written: int | None = None  # keyframe number whose pose went out through handle()
+        self.archive: dict[int, _Keyframe] = {}  # every keyframe so far (the window's are the same objects)
+        self.imu_factors: dict[int, gtsam.NonlinearFactor] = {}  # n -> the IMU factor from keyframe n to n + 1
+        self.first_priors: dict[int, gtsam.NonlinearFactor] = {}
+        self.global_values: gtsam.Values | None = None  # the last global (VI-SLAM) solution
 
     # ---------------------------------------------------------------------------------------- inputs
     def add_imu(self, t: float, gyro, accel) -> bool:
@@ -168,10 +173,16 @@ class DenseVioBackend:
             values.insert(B(n), bias)
             factors[prev.n] = imu_factor(prev.n, n, pim)
         self._count += 1
+        for h, f in factors.items():  # kept for the global phase
+            if h in (PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS):
+                self.first_priors[h] = f
+            elif 0 <= h < VIS_HANDLE:
+                self.imu_factors[h] = f
         self.active[n] = _Keyframe(n, frame, float(t), disp.copy(),
                                    None if appearance is None else np.asarray(appearance, np.float64),
                                    disp_obs=prior_obs, disp_weight=prior_w)
         self.by_frame[frame] = n
+        self.archive[n] = self.active[n]
         self._solve(n, values, factors, [])
         return n
 
@@ -294,9 +305,77 @@ class DenseVioBackend:
                                   disp_obs=obs)
             else:
                 self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs)
+        if packet.global_phase:  # without edges: the request for every keyframe's state that opens the phase
+            return (self.apply_global(packet) if len(packet.ii) else self.global_state(packet.header.stamp)), poses
         if len(packet.ii):
             return self.apply_packet(packet), poses
         return self.state(packet.header.stamp), poses
+
+    # --------------------------------------------------------------------------------- global phase
+    def all_values(self) -> gtsam.Values:
+        """Current estimates of every keyframe: the global solution if there is one, else the window's
+        estimates with the marginalised keyframes at their last window estimate."""
+        if self.global_values is not None:
+            return gtsam.Values(self.global_values)
+        out = gtsam.Values(self.window.retired)
+        for key in self.values.keys():
+            copy_state(self.values, out, key)
+        return out
+
+    def global_state(self, stamp: float = 0.0) -> StatePayload:
+        """Every keyframe (oldest first) at its current estimate, with inverse depths."""
+        return self._state_of([self.archive[n] for n in sorted(self.archive)], self.all_values(), stamp)
+
+    def apply_global(self, packet: DenseFactorPacketPayload) -> StatePayload:
+        """One global (VI-SLAM) iteration: every keyframe's states, the first-keyframe priors, every IMU factor
+        and one dense factor per source with edges in ``packet`` (temporal and spatial), solved by LM in batch;
+        depths back-substituted. Returns the global state."""
+        h, w = self._grid_shape()
+        ii, jj = np.asarray(packet.ii), np.asarray(packet.jj)
+        E = len(ii)
+        if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
+            raise DataError("global factor packet: targets/weights do not match the keyframe grid")
+        by_frame = {kf.frame: n for n, kf in self.archive.items()}
+        values = self.all_values()
+        T_wb = {n: values.atPose3(X(n)).matrix() for n in self.archive}
+        T_cw = {n: np.linalg.inv(T @ self.T_bc) for n, T in T_wb.items()}
+        edges: dict[int, list[int]] = {}
+        for e, (fi, fj) in enumerate(zip(ii.tolist(), jj.tolist())):
+            if fi in by_frame and fj in by_frame:
+                edges.setdefault(by_frame[fi], []).append(e)
+        graph = gtsam.NonlinearFactorGraph()
+        for f in list(self.first_priors.values()) + list(self.imu_factors.values()):
+            graph.add(f)
+        dense = {}
+        for n, es in edges.items():
+            kf = self.archive[n]
+            red = reduce_source(n, T_cw, kf.disp, self.intr, [by_frame[int(jj[e])] for e in es],
+                                EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float)), None, 0.0,
+                                frozenset(), self.cfg.depth_damping, kf.disp_obs, kf.disp_weight)
+            f = DenseVisualFactor(red, T_wb, self.T_bc)
+            if (gf := f.factor()) is not None:
+                graph.add(gf)
+                dense[n] = f
+        if not self.inertial:  # keep every pose determined even if some keyframe has no edge
+            rs, ts = WEAK_POSE_SIGMA
+            for n in self.archive:
+                if n != min(self.archive):
+                    graph.add(gtsam.PriorFactorPose3(X(n), values.atPose3(X(n)), gtsam.noiseModel.Diagonal.Sigmas(
+                        np.array([rs] * 3 + [ts] * 3))))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(GLOBAL_LM_ITERATIONS)
+        self.global_values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        for n, f in dense.items():
+            self.archive[n].disp = f.depth_update(self.global_values, self.archive[n].disp)
+        return self.global_state(packet.header.stamp)
+
+    def global_trajectory(self) -> Trajectory | None:
+        """Every keyframe at the global solution (None before a global phase)."""
+        if self.global_values is None:
+            return None
+        kfs = [self.archive[n] for n in sorted(self.archive)]
+        return Trajectory(np.array([k.t for k in kfs]), np.stack([self.global_values.atPose3(X(k.n)).matrix()
+                                                                  for k in kfs]))
 
     def imu_needed(self, packet: DenseFactorPacketPayload) -> float:
         """Time up to which IMU samples must be buffered before :meth:`handle` can process ``packet``."""
@@ -332,17 +411,19 @@ class DenseVioBackend:
     # ---------------------------------------------------------------------------------------- outputs
     def state(self, stamp: float = 0.0) -> StatePayload:
         """The window's keyframes (oldest first) with poses, velocities, biases and inverse depths."""
-        kfs = [self.active[n] for n in sorted(self.active)]
+        return self._state_of([self.active[n] for n in sorted(self.active)], self.values, stamp)
+
+    def _state_of(self, kfs: list, values: gtsam.Values, stamp: float) -> StatePayload:
         K = len(kfs)
         if self.inertial:
-            biases = [self.values.atConstantBias(B(k.n)) for k in kfs]
-            vel = np.stack([self.values.atVector(V(k.n)) for k in kfs])
+            biases = [values.atConstantBias(B(k.n)) for k in kfs]
+            vel = np.stack([values.atVector(V(k.n)) for k in kfs])
             bg, ba = np.stack([b.gyroscope() for b in biases]), np.stack([b.accelerometer() for b in biases])
         else:  # visual-only: no velocity or bias states
             vel = bg = ba = np.zeros((K, 3))
         return StatePayload(
             Header("state", self.packets, stamp), np.array([k.frame for k in kfs], np.int64),
-            np.array([k.t for k in kfs]), np.stack([self.values.atPose3(X(k.n)).matrix() for k in kfs]),
+            np.array([k.t for k in kfs]), np.stack([values.atPose3(X(k.n)).matrix() for k in kfs]),
             vel, bg, ba, {k.frame: k.disp.astype(np.float32) for k in kfs})
 
     def predict_pose(self, t: float) -> np.ndarray | None:
@@ -397,6 +478,7 @@ class DenseVioBackend:
                 continue
             kf.imu_weight = float(w_u[e])
             out[ni] = imu_factor(ni, nj, self._preintegrate(self.active[ni], kf.t, kf.imu_weight))
+            self.imu_factors[ni] = out[ni]
         return out
 
     def _solve(self, n: int, values: gtsam.Values, factors: dict, remove: list[int]) -> None:
@@ -405,7 +487,7 @@ class DenseVioBackend:
         for m in sorted(gone):
             kf = self.active.pop(m)
             del self.by_frame[kf.frame]
-            self.done.append((kf.t, self.window.retired_poses.pop(m)))
+            self.done.append((kf.t, self.window.retired.atPose3(X(m)).matrix()))
         for h in consumed:
             src = h - VIS_HANDLE
             if h >= VIS_HANDLE and src in self.active:

@@ -26,6 +26,16 @@ from gtsam.symbol_shorthand import B, V, X
 log = logging.getLogger(__name__)
 
 
+def copy_state(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
+    """Insert or overwrite ``key`` (an X pose, V velocity or B bias) of ``src`` in ``dst``."""
+    kind = chr(gtsam.Symbol(key).chr())
+    value = {"x": src.atPose3, "v": src.atVector, "b": src.atConstantBias}[kind](key)
+    if dst.exists(key):
+        dst.update(key, value)
+    else:
+        dst.insert(key, value)
+
+
 def keyframe_keys(k: int) -> set[int]:
     """The three state keys of keyframe k."""
     return {X(k), V(k), B(k)}
@@ -239,7 +249,7 @@ class LmWindow(_WindowBase):
         self._values = gtsam.Values()
         self._params = gtsam.LevenbergMarquardtParams()
         self._params.setMaxIterations(options.lm_iterations)
-        self.retired_poses: dict[int, np.ndarray] = {}  # keyframe -> (4,4) X(k) estimate when marginalised
+        self.retired = gtsam.Values()  # the states of marginalised keyframes, at their last estimate
 
     def update(self, k: int, values: gtsam.Values, factors: dict[int, gtsam.NonlinearFactor],
                remove: list[int]) -> tuple[gtsam.Values, list[int]]:
@@ -289,8 +299,9 @@ class LmWindow(_WindowBase):
             if g is not None and len(g.keys()) > 0:
                 keep.append(gtsam.LinearContainerFactor(g, self._values))
         self._marginals = keep
-        if self._values.exists(X(j)):
-            self.retired_poses[j] = self._values.atPose3(X(j)).matrix()
+        for key in mk:
+            if self._values.exists(key):
+                copy_state(self._values, self.retired, key)
         for key in mk:
             if self._values.exists(key):
                 self._values.erase(key)

@@ -225,13 +225,15 @@ def _run_dvi(args: argparse.Namespace) -> int:
     out = Path(args.out)
     opt = RunOptions(system="dvi", sensors=args.sensors, solver="lm", window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
-                     weights=args.weights, iterations=args.iterations, onnx=args.onnx)
+                     weights=args.weights, iterations=args.iterations, onnx=args.onnx,
+                     global_iterations=args.global_iterations)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
         if args.sequential:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
-                                        max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx)
+                                        max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
+                                        global_iterations=args.global_iterations)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -309,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--onnx", default=None, help="dvi: run the network on onnxruntime from this export folder "
                                                 "(dvi-slam export-onnx; --weights still gives its config)")
     r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
+    r.add_argument("--global-iterations", type=int, default=0,
+                   help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
+                        "(temporal + spatial edges, batch LM); writes global.tum")
     r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu"], default=None,
                    help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | mono | rgbd | rgbd-imu")
     r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")

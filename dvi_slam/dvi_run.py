@@ -51,8 +51,12 @@ def backend_config(window: int = 8):
                           first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3))
 
 
+GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
+
+
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
-                       max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu") -> dict:
+                       max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
+                       global_iterations: int = 0) -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -67,7 +71,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir)
     cam = seq.camera
-    fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations))
+    fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations))
     rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
     be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window))
     t0 = time.time()
@@ -103,4 +107,6 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
         for t, T in be.flush():
             writer.write(t, T)
     write_tum(out / "keyframes.tum", be.keyframe_trajectory())
+    if (glob := be.global_trajectory()) is not None:
+        write_tum(out / GLOBAL_FILE, glob)
     return {"wall_s": time.time() - t0, "keyframes": keyframes}

@@ -143,6 +143,8 @@ def main_frontend(argv=None) -> int:
         p.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
         p.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
         p.add_argument("--onnx", default=None, help="dvi: onnxruntime export folder (dvi-slam export-onnx)")
+        p.add_argument("--global-iterations", type=int, default=0,
+                       help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
 
     def run(args, seq, transport):
         if args.system == "dvi":
@@ -153,7 +155,8 @@ def main_frontend(argv=None) -> int:
 
             _check_sensors(args, DVI_SENSORS)
             model, _ = load_network(args.weights, args.onnx)
-            return run_dvi_frontend(transport, model, seq.camera, DviFrontendConfig(iterations=args.iterations),
+            fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations)
+            return run_dvi_frontend(transport, model, seq.camera, fcfg,
                                     idle_timeout_s=args.idle_timeout, use_depth=args.sensors.startswith("rgbd"))
         _check_sensors(args, CLASSIC_SENSORS)
         from frontend.classic_node import run_classic_frontend

@@ -32,6 +32,7 @@ SHUTDOWN_GRACE_S = 10.0
 TRAJECTORY_FILE = "trajectory.tum"
 KEYFRAMES_FILE = "keyframes.tum"
 METRICS_FILE = "metrics.json"
+GLOBAL_FILE = "global.tum"
 PLOT_FILE = "trajectory.png"
 
 
@@ -58,6 +59,7 @@ class RunOptions:
     weights: str | None = None  # dvi: network checkpoint
     iterations: int = 4  # dvi: network + backend iterations per keyframe
     onnx: str | None = None  # dvi: onnxruntime export folder
+    global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
 
 
 def _free_ports(n: int) -> list[int]:
@@ -93,7 +95,8 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
         "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
         + (["--weights", opt.weights] if opt.weights else [])
-        + (["--onnx", opt.onnx] if opt.onnx else []),
+        + (["--onnx", opt.onnx] if opt.onnx else [])
+        + (["--global-iterations", str(opt.global_iterations)] if opt.global_iterations else []),
         "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
                           "--realtime", str(opt.realtime), "--system", opt.system]
         + ([] if opt.max_frames is None else ["--max-frames", str(opt.max_frames)]),
@@ -224,6 +227,10 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
                         "est_length_m": round(traj.length(), 3)})
         if len(kfs) >= 3:
             metrics["keyframe_ate_rmse"] = evaluate(kfs, gt, align="se3").ate_rmse
+        glob = _read_or_empty(out / GLOBAL_FILE)
+        if len(glob) >= 3:  # the learned system's global (VI-SLAM) phase
+            metrics["global_keyframe_ate_rmse"] = evaluate(glob, gt, align="se3").ate_rmse
+            metrics["global_keyframe_ate_scale_rmse"] = evaluate(glob, gt, align="sim3").ate_rmse
         plot_trajectories(r_se3, out / PLOT_FILE, title=f"{opt.system} {opt.sensors} {opt.solver} on {seq.name}")
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics

@@ -33,6 +33,7 @@ KEYFRAME_FLOW_GRID_PX = 1.0
 """Mean flow (grid pixels) to the last keyframe that makes a new keyframe: about the low end of the
 training clips' spacing (1-4 grid pixels between frames)."""
 MOTION_ITERATIONS = 3  # flow-only updates (no geometry) the motion filter runs on (last keyframe, frame)
+SPATIAL_MAX_FLOW_GRID_PX = 4.0  # global graph: keyframes this close in induced flow get a spatial edge
 MAX_KEYFRAME_GAP_S = 0.5  # a keyframe at least this often: IMU preintegration weakens over long gaps
 
 
@@ -43,6 +44,8 @@ class DviFrontendConfig:
     Attributes:
         keyframe_flow: motion-filter threshold (grid pixels); radius: edges to this many previous keyframes.
         iterations: network + backend iterations per new keyframe; feature_metric: send w^f and F^a.
+        global_iterations: iterations of the global (VI-SLAM) phase at the end of the run (0: VIO only);
+        spatial_max_flow, spatial_per_keyframe: spatial edges of the global frame graph.
     """
 
     keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
@@ -50,6 +53,9 @@ class DviFrontendConfig:
     radius: int = 2
     iterations: int = 4
     feature_metric: bool = True
+    global_iterations: int = 0
+    spatial_max_flow: float = SPATIAL_MAX_FLOW_GRID_PX
+    spatial_per_keyframe: int = 2
 
 
 @dataclass
@@ -83,6 +89,8 @@ class DviFrontend:
         self.T_bc = torch.as_tensor(camera.T_bc, dtype=torch.float32)
         self.keyframes: list[_Keyframe] = []
         self.hidden: dict[tuple[int, int], torch.Tensor] = {}  # (frame i, frame j) -> (hidden,h,w)
+        self.archive: dict[int, _Keyframe] = {}  # every keyframe (for the global phase; no appearance kept)
+        self.global_hidden: dict[tuple[int, int], torch.Tensor] = {}
         self.frames_seen = 0
 
     # ------------------------------------------------------------------------------------ keyframes
@@ -102,6 +110,7 @@ class DviFrontend:
             if kf.t - last.t < self.cfg.max_keyframe_gap_s and self._motion(last, kf) < self.cfg.keyframe_flow:
                 return False
         self.keyframes.append(kf)
+        self.archive[kf.frame] = kf
         n = len(self.keyframes)
         for prev in self.keyframes[max(0, n - 1 - self.cfg.radius):n - 1]:
             for a, b in ((prev, kf), (kf, prev)):
@@ -128,24 +137,42 @@ class DviFrontend:
         """Drop keyframes the backend no longer holds and edges it no longer uses."""
         keep = set(int(f) for f in window_frames)
         frozen = set(int(f) for f in frozen)
+        for k in self.keyframes:
+            if k.frame not in keep:
+                k.app = None  # the global phase runs without the feature-metric factor: free the memory
         self.keyframes = [k for k in self.keyframes if k.frame in keep]
         self.hidden = {e: h for e, h in self.hidden.items() if e[0] in keep and e[1] in keep and e[0] not in frozen}
 
     # ------------------------------------------------------------------------------------ iterations
     @torch.no_grad()
     def iterate(self, state: StatePayload, iteration: int = 0) -> DenseFactorPacketPayload | None:
-        """One network iteration at the backend's estimate; None when there is no edge to update."""
+        """One network iteration at the backend's window estimate; None when there is no edge to update."""
         self.forget(list(state.frame_indices))
-        if not self.hidden:
-            return None
-        index = {int(f): k for k, f in enumerate(state.frame_indices)}
-        by_frame = {k.frame: k for k in self.keyframes}
+        index = {int(f) for f in state.frame_indices}
         edges = [e for e in self.hidden if e[0] in index and e[1] in index]
+        if not edges:
+            return None
+        return self._run_edges(state, edges, self.hidden, {k.frame: k for k in self.keyframes}, iteration,
+                               feature_metric=self.cfg.feature_metric, global_phase=False)
+
+    @torch.no_grad()
+    def iterate_global(self, state: StatePayload, edges: list[tuple[int, int]],
+                       iteration: int = 0) -> DenseFactorPacketPayload | None:
+        """One network iteration over ``edges`` (frame pairs) of every keyframe at the global estimate; the
+        GRU states of these edges persist across global iterations (fresh from the source's context)."""
+        if not edges:
+            return None
+        for e in edges:
+            if e not in self.global_hidden:
+                self.global_hidden[e] = self.archive[e[0]].net0.clone()
+        return self._run_edges(state, edges, self.global_hidden, self.archive, iteration, feature_metric=False,
+                               global_phase=True)
+
+    def _run_edges(self, state, edges, hidden, by_frame, iteration, feature_metric, global_phase):
+        index = {int(f): k for k, f in enumerate(state.frame_indices)}
         ii = torch.tensor([index[a] for a, _ in edges])
         jj = torch.tensor([index[b] for _, b in edges])
-        T_wc = torch.as_tensor(state.T_wb, dtype=torch.float32) @ self.T_bc
-        G = lie.inv(T_wc)
-        disps = torch.stack([torch.as_tensor(state.depths[int(f)], dtype=torch.float32) for f in state.frame_indices])
+        G, disps = self._geometry(state)
         coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
         from .net.corr import CorrPyramid
 
@@ -155,14 +182,14 @@ class DviFrontend:
         corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
         coords0 = coords_grid(self.h, self.w, coords1.dtype)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net = torch.stack([self.hidden[e] for e in edges])
+        net = torch.stack([hidden[e] for e in edges])
         inp = torch.stack([by_frame[a].inp for a, _ in edges])
         net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, flow)
         for e, h in zip(edges, net):
-            self.hidden[e] = h
+            hidden[e] = h
         target = coords1 + delta.permute(0, 2, 3, 1)
         appearance = {}
-        if self.cfg.feature_metric:
+        if feature_metric:
             for k in self.keyframes:
                 if k.app is not None and not k.sent_app:
                     appearance[k.frame] = k.app.numpy().astype(np.float32)
@@ -172,8 +199,47 @@ class DviFrontend:
             Header("factors", iteration, float(state.times[-1]) if len(state.times) else 0.0), iteration,
             frames[0], frames[1], target.numpy().astype(np.float32),
             w_r.permute(0, 2, 3, 1).numpy().astype(np.float32),
-            w_f[:, 0].numpy().astype(np.float32) if self.cfg.feature_metric else None, appearance,
-            w_u.numpy().astype(np.float32))
+            w_f[:, 0].numpy().astype(np.float32) if feature_metric else None, appearance,
+            None if global_phase else w_u.numpy().astype(np.float32), global_phase=global_phase)
+
+    def _geometry(self, state: StatePayload) -> tuple[torch.Tensor, torch.Tensor]:
+        """Camera-from-world poses (K,4,4) and inverse depths (K,h,w) of a state's keyframes."""
+        T_wc = torch.as_tensor(state.T_wb, dtype=torch.float32) @ self.T_bc
+        disps = torch.stack([torch.as_tensor(state.depths[int(f)], dtype=torch.float32) for f in state.frame_indices])
+        return lie.inv(T_wc), disps
+
+    def global_edges(self, state: StatePayload) -> list[tuple[int, int]]:
+        """The global frame graph over a state's keyframes: temporal edges (both directions, ``radius``) plus
+        spatial ones: for each keyframe, up to ``spatial_per_keyframe`` non-adjacent keyframes whose mean
+        induced flow from it (the current poses and depths) is below ``spatial_max_flow`` grid pixels with at
+        least half of its points in view (DROID's flow distance: scale-free, it needs no metric threshold)."""
+        frames = [int(f) for f in state.frame_indices if int(f) in self.archive]
+        r = self.cfg.radius
+        edges = {(a, b) for i, a in enumerate(frames) for b in frames[max(0, i - r):i + r + 1] if a != b}
+        n = len(frames)
+        if n <= r + 1:
+            return sorted(edges)
+        G, disps = self._geometry(state)
+        pos = {int(f): k for k, f in enumerate(state.frame_indices)}
+        pairs = [(a, b) for i, a in enumerate(frames) for b in frames if abs(frames.index(b) - i) > r]
+        if pairs:
+            ii = torch.tensor([pos[a] for a, _ in pairs])
+            jj = torch.tensor([pos[b] for _, b in pairs])
+            coords, valid = projective_transform(G, disps, self.intr, ii, jj)
+            inside = valid * ((coords[..., 0] >= 0) & (coords[..., 0] <= self.w - 1) & (coords[..., 1] >= 0)
+                              & (coords[..., 1] <= self.h - 1)).to(valid.dtype)
+            flow = (coords - coords_grid(self.h, self.w, coords.dtype)).norm(dim=-1)
+            frac = inside.mean((1, 2))
+            dist = (flow * inside).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1.0)
+            best: dict[int, list[tuple[float, int]]] = {}
+            for (a, b), d, fr in zip(pairs, dist.tolist(), frac.tolist()):
+                if fr >= 0.5 and d < self.cfg.spatial_max_flow:
+                    best.setdefault(a, []).append((d, b))
+            for a, cands in best.items():
+                for _, b in sorted(cands)[:self.cfg.spatial_per_keyframe]:
+                    edges.add((a, b))
+                    edges.add((b, a))
+        return sorted(edges)
 
     def initial_depth(self) -> np.ndarray:
         """(h,w) starting inverse depth of a new keyframe (the clip solver's constant, as in training)."""
@@ -227,8 +293,22 @@ class DviFrontendSession:
         return True
 
     def finish(self) -> None:
-        """Ask for the poses of the trailing non-keyframes (and the last keyframe's final estimate)."""
+        """Ask for the poses of the trailing non-keyframes (and the last keyframe's final estimate), then run
+        the global phase if configured."""
         self._send(self._control_packet(self.pending[-1] if self.pending else 0.0))
+        if self.fe.cfg.global_iterations <= 0 or not self.fe.archive:
+            return
+        start = self._control_packet(0.0)
+        start.global_phase = True
+        state = self._send(start)  # the backend answers with every keyframe
+        edges = self.fe.global_edges(state)
+        log.info("global phase: %d keyframes, %d edges, %d iterations", len(state.frame_indices), len(edges),
+                 self.fe.cfg.global_iterations)
+        for it in range(self.fe.cfg.global_iterations):
+            packet = self.fe.iterate_global(state, edges, it)
+            if packet is None:
+                break
+            state = self._send(packet)
 
     def _initial_depth(self) -> np.ndarray:
         """A new keyframe starts at the median inverse depth of the newest keyframe (constant at the start)."""

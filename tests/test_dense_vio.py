@@ -147,3 +147,25 @@ def test_visual_only_rgbd_window_recovers_metric_poses():
     assert err.max() < 0.05, err  # metres, no scale alignment (64x48 images, 0.05 px target noise, no IMU)
     assert np.allclose(be.state().velocities, 0.0)  # no inertial states
     assert be.predict_pose(w.times[-1] + 0.1) is not None  # constant-velocity extrapolation
+
+
+def test_global_phase_refines_every_keyframe_in_batch():
+    w = _World()
+    be, _ = _run(w, window=5)
+    online = be.keyframe_trajectory()
+    err_online = np.linalg.norm(online.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
+    assert be.global_trajectory() is None
+    state = be.global_state()
+    assert list(state.frame_indices) == list(range(len(w.times)))  # marginalised keyframes included
+    rng = np.random.default_rng(5)
+    frames = list(range(len(w.times)))
+    for it in range(3):
+        pk = w.packet(frames, rng, seq=1000 + it)
+        pk.global_phase = True
+        state, poses = be.handle(pk)
+        assert poses == []
+    glob = be.global_trajectory()
+    err = np.linalg.norm(glob.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
+    rmse = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    assert err.max() < err_online.max() and rmse(err) < rmse(err_online), (err, err_online)
+    assert np.allclose(state.T_wb, glob.T)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -76,8 +77,8 @@ def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
 
 def _cli_run(seq_dir, weights, out, *extra):
     return subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--sensors",
-                           "mono-imu", "--weights", str(weights), "--max-frames", "20", "--window", "5",
-                           "--iterations", "2", "--out", str(out), "--json", *extra],
+                           "mono-imu", "--weights", str(weights), "--max-frames", "40", "--window", "5",
+                           "--iterations", "2", "--global-iterations", "2", "--out", str(out), "--json", *extra],
                           capture_output=True, text=True, timeout=600)
 
 
@@ -88,8 +89,14 @@ def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path)
     r_proc = _cli_run(seq_dir, weights, tmp_path / "proc")
     assert r_proc.returncode == 0, r_proc.stderr
     a, b = read_tum(tmp_path / "seq" / "trajectory.tum"), read_tum(tmp_path / "proc" / "trajectory.tum")
-    assert len(a.t) == len(b.t) == 20
+    assert len(a.t) == len(b.t) == 40
     assert np.allclose(a.t, b.t) and np.allclose(a.T, b.T, atol=1e-6)  # same packets, same answers
+    ga, gb = read_tum(tmp_path / "seq" / "global.tum"), read_tum(tmp_path / "proc" / "global.tum")
+    kfs = read_tum(tmp_path / "seq" / "keyframes.tum")
+    assert len(ga.t) == len(kfs.t) and np.allclose(ga.T, gb.T, atol=1e-6)  # the global phase too
+    assert not np.allclose(ga.T, kfs.T, atol=1e-6)  # and it moved the keyframes
+    m = json.loads(r_seq.stdout.strip().splitlines()[-1])
+    assert m["global_keyframe_ate_rmse"] is not None
     for name in ("player", "frontend", "backend"):
         assert (tmp_path / "proc" / f"process_{name}.json").is_file()
 
@@ -155,3 +162,26 @@ def test_dead_backend_stops_the_frontend(sequence, tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait(timeout=10)
+
+
+def test_global_graph_links_revisited_places(sequence):
+    from dvi_common.payloads import Header, StatePayload
+
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=1))
+    for i in range(6):
+        fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+    # out and back along x: keyframe 5 returns to keyframe 0's place, keyframes 2-3 are 3 m away
+    xs = [0.0, 1.5, 3.0, 3.0, 1.5, 0.0]
+    T = np.stack([np.eye(4)] * 6)
+    T[:, 1, 3] = xs  # body y = camera -x: sideways motion, the view shifts out of the image far away
+    state = StatePayload(Header("state", 0, 0.0), np.arange(6), np.arange(6) * 0.1, T, np.zeros((6, 3)),
+                         np.zeros((6, 3)), np.zeros((6, 3)), {i: np.full((6, 8), 0.5, np.float32) for i in range(6)})
+    edges = set(fe.global_edges(state))
+    assert {(i, i + 1) for i in range(5)} <= edges and {(i + 1, i) for i in range(5)} <= edges
+    assert (0, 5) in edges and (5, 0) in edges  # the revisit
+    assert (0, 3) not in edges and (2, 5) not in edges  # far apart: no spatial edge
+    packet = fe.iterate_global(state, sorted(edges))
+    assert packet.global_phase and len(packet.ii) == len(edges) and packet.imu_weight is None

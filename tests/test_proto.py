@@ -68,6 +68,9 @@ def sample_payloads(rng: np.random.Generator) -> list:
                                  new_keyframe_depth=rng.random((h, w)).astype(np.float32),
                                  pose_times=np.array([3.1, 3.15, 3.2]),
                                  observed_depth=np.where(rng.random((h, w)) < 0.5, 0.0, 0.4).astype(np.float32)),
+        DenseFactorPacketPayload(_header("factors"), 2, np.array([0, 5]), np.array([5, 0]),
+                                 rng.normal(size=(2, h, w, 2)).astype(np.float32),
+                                 rng.random((2, h, w, 2)).astype(np.float32), global_phase=True),
         StatePayload(_header("state"), np.array([3, 4], np.int64), np.array([0.1, 0.2]),
                      np.stack([np.eye(4), np.eye(4)]), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
                      rng.normal(size=(2, 3)), depths={3: rng.random((4, 5)), -1: np.full((4, 5), np.nan)}),
@@ -132,7 +135,7 @@ def test_every_payload_type_has_a_schema():
     assert types == {k.payload_type for k in codec.KINDS}
 
 
-@pytest.mark.parametrize("index", range(10))
+@pytest.mark.parametrize("index", range(11))
 def test_round_trip_every_payload_type(index):
     payload = sample_payloads(np.random.default_rng(index))[index]
     data = codec.encode(payload)

@@ -231,6 +231,7 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
         array_to_proto(p.pose_times, m.pose_times)
     if p.observed_depth is not None:
         array_to_proto(p.observed_depth, m.observed_depth)
+    m.global_phase = bool(p.global_phase)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -269,6 +270,7 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         new_keyframe_depth=_optional(m, "new_keyframe_depth"),
         pose_times=_optional(m, "pose_times"),
         observed_depth=_optional(m, "observed_depth"),
+        global_phase=bool(m.global_phase),
     )
     _factors_check(p)
     return p
