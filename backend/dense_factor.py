@@ -57,23 +57,35 @@ def _error(R: np.ndarray, e: np.ndarray, poses0: list[gtsam.Pose3], this: gtsam.
 class DenseVisualFactor:
     """A source keyframe's reduced visual quadratic as a GTSAM factor, plus its depth back-substitution.
 
+    The reduced system's pose blocks belong to *nodes*: a keyframe's camera. With one camera a node is the
+    keyframe itself; with a stereo rig ``node_keyframe`` / ``node_T_bc`` say which keyframe's body pose and
+    which extrinsic a node has, and the blocks of the two cameras of one keyframe add up on its ``X(k)``.
+
     Args:
         red: the reduced system (camera tangents) from :func:`backend.dense_visual.reduce_source`.
         T_wb0: keyframe -> (4,4) body pose at the linearisation point (the same poses ``red`` used).
-        T_bc: (4,4) body-from-camera.
+        T_bc: (4,4) body-from-camera (of every node unless ``node_T_bc`` is given).
         key: keyframe -> GTSAM key (default ``X(k)``).
     """
 
-    def __init__(self, red: ReducedSystem, T_wb0: dict[int, np.ndarray], T_bc: np.ndarray, key=X):
+    def __init__(self, red: ReducedSystem, T_wb0: dict[int, np.ndarray], T_bc: np.ndarray, key=X,
+                 node_keyframe=None, node_T_bc=None):
         self.red = red
-        self.M = camera_tangent_map(T_bc)
-        n = len(red.keys)
-        Mb = np.kron(np.eye(n), self.M)
-        self.S = Mb.T @ red.S @ Mb
-        self.y = Mb.T @ red.y
-        self.keys = [key(k) for k in red.keys]
-        self.poses0 = [gtsam.Pose3(T_wb0[k]) for k in red.keys]
-        self.R, self.e = whitened_system(self.S, self.y) if n else (np.zeros((0, 0)), np.zeros(0))
+        node_keyframe = node_keyframe or (lambda node: node)
+        node_T_bc = node_T_bc or (lambda node: T_bc)
+        self.node_kf = [node_keyframe(nd) for nd in red.keys]
+        self.node_M = [camera_tangent_map(node_T_bc(nd)) for nd in red.keys]
+        kfs = list(dict.fromkeys(self.node_kf))  # body keys, in first-appearance order
+        col = {k: 6 * i for i, k in enumerate(kfs)}
+        A = np.zeros((6 * len(red.keys), 6 * len(kfs)))
+        for i, (k, M) in enumerate(zip(self.node_kf, self.node_M)):
+            A[6 * i:6 * i + 6, col[k]:col[k] + 6] = M
+        self.S = A.T @ red.S @ A
+        self.y = A.T @ red.y
+        self.keyframes = kfs
+        self.keys = [key(k) for k in kfs]
+        self.poses0 = [gtsam.Pose3(T_wb0[k]) for k in kfs]
+        self.R, self.e = whitened_system(self.S, self.y) if kfs else (np.zeros((0, 0)), np.zeros(0))
 
     @property
     def rank(self) -> int:
@@ -89,11 +101,10 @@ class DenseVisualFactor:
     def depth_update(self, values: gtsam.Values, disp0: np.ndarray) -> np.ndarray:
         """Back-substituted inverse depth (h,w) of the source after the poses moved to ``values`` (poses
         missing from ``values`` count as unmoved)."""
-        dx = {}
-        for k, key, p0 in zip(self.red.keys, self.keys, self.poses0):
-            if not values.exists(key):
-                continue
-            xi = gtsam.Pose3.Logmap(p0.between(values.atPose3(key)))
-            dx[k] = self.M @ xi
+        xi = {}
+        for k, key, p0 in zip(self.keyframes, self.keys, self.poses0):
+            if values.exists(key):
+                xi[k] = gtsam.Pose3.Logmap(p0.between(values.atPose3(key)))
+        dx = {nd: M @ xi[k] for nd, k, M in zip(self.red.keys, self.node_kf, self.node_M) if k in xi}
         dz = self.red.depth_update(dx).reshape(disp0.shape)
         return np.maximum(disp0 + dz, MIN_DISP)

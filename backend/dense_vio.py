@@ -93,15 +93,22 @@ class DenseVioBackend:
         camera: the network-resolution camera (K of the full-resolution images the frontend sees, T_bc).
         imu_noise: continuous-time IMU noise, or None for a visual-only window (poses only; the first pose
             fixes the gauge, measured depth or a loose first-keyframe depth prior the scale);
-        imu_rate_hz: nominal IMU rate (gap detection).
+        imu_rate_hz: nominal IMU rate (gap detection); right_camera: the right camera of a rectified stereo rig
+            (its images are edge targets of the left images, which own the inverse depth; the baseline gives scale).
     """
 
     def __init__(self, camera: PinholeCamera, imu_noise: ImuNoise | None, imu_rate_hz: float | None = None,
-                 config: DenseVioConfig | None = None):
+                 config: DenseVioConfig | None = None, right_camera: PinholeCamera | None = None):
         self.cfg = config or DenseVioConfig()
         self.camera = camera
         self.T_bc = camera.T_bc
         self.intr = grid_intrinsics(camera.K)
+        self.T_bcs = [camera.T_bc]  # per camera of the rig: 0 left (owns depth), 1 right (stereo)
+        if right_camera is not None:
+            if not np.allclose(right_camera.K, camera.K, rtol=1e-6):
+                raise ValueError("stereo needs rectified cameras with one K (the EuRoC reader rectifies)")
+            self.T_bcs.append(right_camera.T_bc)
+        self.stereo = right_camera is not None
         self.inertial = imu_noise is not None
         self.params = preintegration_params(imu_noise) if self.inertial else None
         self.imu = ImuBuffer(imu_rate_hz or 200.0)
@@ -195,7 +202,7 @@ class DenseVioBackend:
             ok = obs > 0
             w = np.where(ok, 1.0 / (self.cfg.depth_rel_sigma * np.where(ok, obs, 1.0)) ** 2, 0.0)
             return obs, w
-        if first and not self.inertial:  # visual-only mono: the scale gauge
+        if first and not self.inertial and not self.stereo:  # visual-only mono: the scale gauge
             return disp.copy(), 1.0 / (self.cfg.mono_scale_rel_sigma * disp) ** 2
         return None, None
 
@@ -251,20 +258,12 @@ class DenseVioBackend:
             if ni is None or nj is None or self.active[ni].frozen:
                 continue  # outside the window, or its information already lives in the marginal prior
             edges.setdefault(ni, []).append(e)
-        T_cw = {n: np.linalg.inv(self.values.atPose3(X(n)).matrix() @ self.T_bc) for n in self.active}
         T_wb = {n: self.values.atPose3(X(n)).matrix() for n in self.active}
-        feats = {n: kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
+        feats = {(n, 0): kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
+        cams = self._edge_cameras(packet, E)
         factors, remove, dense = {}, [], {}
         for n, es in edges.items():
-            kf = self.active[n]
-            targets = [self.by_frame[int(jj[e])] for e in es]
-            use_fm = fw is not None and self.cfg.fm_scale > 0 and n in feats and all(j in feats for j in targets)
-            data = EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float),
-                            fw[es].astype(float) if use_fm else None)
-            red = reduce_source(n, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
-                                self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping,
-                                kf.disp_obs, kf.disp_weight)
-            f = DenseVisualFactor(red, T_wb, self.T_bc)
+            f = self._dense_factor(self.active[n], es, packet, fw, cams, T_wb, feats, self.by_frame)
             gf = f.factor()
             if gf is None:
                 remove.append(VIS_HANDLE + n)
@@ -278,6 +277,29 @@ class DenseVioBackend:
             if n in self.active:
                 self.active[n].disp = f.depth_update(self.values, self.active[n].disp)
         return self.state(packet.header.stamp)
+
+    def _edge_cameras(self, packet: DenseFactorPacketPayload, E: int) -> np.ndarray:
+        cams = np.zeros(E, int) if packet.jj_camera is None else np.asarray(packet.jj_camera, int)
+        if np.any((cams < 0) | (cams >= len(self.T_bcs))):
+            raise DataError(f"factor packet: edge cameras {sorted(set(cams.tolist()))} but the backend has "
+                            f"{len(self.T_bcs)} camera(s)")
+        return cams
+
+    def _dense_factor(self, kf: _Keyframe, es: list[int], packet: DenseFactorPacketPayload, fw, cams: np.ndarray,
+                      T_wb: dict, feats: dict, by_frame: dict) -> DenseVisualFactor:
+        """The dense factor of source ``kf`` (its left image) over the edges ``es`` of ``packet``; nodes are
+        (keyframe, camera) and the two cameras of a stereo keyframe share its body pose."""
+        targets = [(by_frame[int(packet.jj[e])], int(cams[e])) for e in es]
+        T_cw = {(n, c): np.linalg.inv(T_wb[n] @ self.T_bcs[c]) for n in T_wb for c in range(len(self.T_bcs))}
+        src = (kf.n, 0)
+        use_fm = fw is not None and self.cfg.fm_scale > 0 and src in feats and all(t in feats for t in targets)
+        data = EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float),
+                        fw[es].astype(float) if use_fm else None)
+        red = reduce_source(src, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
+                            self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping,
+                            kf.disp_obs, kf.disp_weight)
+        return DenseVisualFactor(red, T_wb, self.T_bc, node_keyframe=lambda nd: nd[0],
+                                 node_T_bc=lambda nd: self.T_bcs[nd[1]])
 
     def handle(self, packet: DenseFactorPacketPayload) -> tuple[StatePayload, list[tuple[float, np.ndarray]]]:
         """A frontend packet, in wire order: poses for its non-keyframe times, the keyframe it opens (the first
@@ -338,7 +360,7 @@ class DenseVioBackend:
         by_frame = {kf.frame: n for n, kf in self.archive.items()}
         values = self.all_values()
         T_wb = {n: values.atPose3(X(n)).matrix() for n in self.archive}
-        T_cw = {n: np.linalg.inv(T @ self.T_bc) for n, T in T_wb.items()}
+        cams = self._edge_cameras(packet, E)
         edges: dict[int, list[int]] = {}
         for e, (fi, fj) in enumerate(zip(ii.tolist(), jj.tolist())):
             if fi in by_frame and fj in by_frame:
@@ -348,11 +370,7 @@ class DenseVioBackend:
             graph.add(f)
         dense = {}
         for n, es in edges.items():
-            kf = self.archive[n]
-            red = reduce_source(n, T_cw, kf.disp, self.intr, [by_frame[int(jj[e])] for e in es],
-                                EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float)), None, 0.0,
-                                frozenset(), self.cfg.depth_damping, kf.disp_obs, kf.disp_weight)
-            f = DenseVisualFactor(red, T_wb, self.T_bc)
+            f = self._dense_factor(self.archive[n], es, packet, None, cams, T_wb, {}, by_frame)
             if (gf := f.factor()) is not None:
                 graph.add(gf)
                 dense[n] = f

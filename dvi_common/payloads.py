@@ -110,6 +110,8 @@ class DenseFactorPacketPayload:
         pose_times: optional (F,) times of the non-keyframes since the previous packet (the backend writes
             their IMU-propagated poses).
         observed_depth: optional (h,w) measured inverse depth of the new keyframe (RGB-D; 0 where none).
+        jj_camera: optional (E,) camera of each edge's target keyframe (0: left / mono, 1: right of a stereo
+            rig; the sources are always left images, which own the inverse depth).
         global_phase: the edges span every keyframe (temporal and spatial, VI-SLAM); the backend answers with
             a batch solution over all keyframes instead of a window step.
     """
@@ -129,3 +131,4 @@ class DenseFactorPacketPayload:
     pose_times: np.ndarray | None = None
     observed_depth: np.ndarray | None = None
     global_phase: bool = False
+    jj_camera: np.ndarray | None = None

@@ -211,13 +211,13 @@ def _run_dvi(args: argparse.Namespace) -> int:
     from .dvi_run import load_network, run_dvi_sequential
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
-    if args.sensors == "stereo-imu":
-        raise DataError("the dvi system runs mono-imu, mono, rgbd or rgbd-imu (stereo is not implemented yet)",
-                        args.dataset)
+
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
                                      train_cfg.get("height", DVI_RESOLUTION[1]))
-    seq = open_sequence(args.dataset, stereo=False, resolution=resolution)
+    seq = open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=resolution)
+    if args.sensors.startswith("stereo") and len(seq.cameras) < 2:
+        raise DataError(f"--sensors {args.sensors} needs two cameras", args.dataset)
     if args.sensors.endswith("imu") and (seq.imu is None or seq.imu_noise is None):
         raise DataError(f"--sensors {args.sensors} needs IMU data and its noise parameters", args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
@@ -314,8 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
                         "(temporal + spatial edges, batch LM); writes global.tum")
-    r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu"], default=None,
-                   help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | mono | rgbd | rgbd-imu")
+    r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu"], default=None,
+                   help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | stereo-imu | stereo | "
+                        "mono | rgbd | rgbd-imu")
     r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
     r.add_argument("--resolution", type=_resolution, default=None,

@@ -58,22 +58,26 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
                        global_iterations: int = 0) -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
-    mono, rgbd or rgbd-imu."""
+    mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
     from dvi_common.pipeline.player import imu_index_after
     from dvi_common.transport import codec
     from frontend.dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
 
-    inertial, rgbd = sensors.endswith("imu"), sensors.startswith("rgbd")
+    inertial, rgbd, stereo = sensors.endswith("imu"), sensors.startswith("rgbd"), sensors.startswith("stereo")
+    if stereo and len(seq.cameras) < 2:
+        raise DataError(f"--sensors {sensors} needs two cameras (open the sequence with stereo)", seq.name)
+    right = seq.cameras[1] if stereo else None
     if inertial and (seq.imu is None or seq.imu_noise is None):
         raise DataError("the DVI system needs IMU data and its noise parameters for --sensors " + sensors, seq.name)
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir)
     cam = seq.camera
-    fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations))
+    fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
+                     right_camera=right)
     rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
-    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window))
+    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window), right_camera=right)
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
@@ -102,7 +106,8 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
                 continue
             if rgbd and f.depth is None:
                 raise DataError(f"frame {i} has no depth map (--sensors {sensors} needs RGB-D data)", seq.name)
-            keyframes += session.add_frame(i, t, f.images[cam.name], f.depth if rgbd else None)
+            keyframes += session.add_frame(i, t, f.images[cam.name], f.depth if rgbd else None,
+                                           f.images.get(right.name) if stereo else None)
         session.finish()
         for t, T in be.flush():
             writer.write(t, T)

@@ -18,9 +18,9 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 
-SENSORS = ("stereo-imu", "mono-imu", "mono", "rgbd", "rgbd-imu")
+SENSORS = ("stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu")
 CLASSIC_SENSORS = ("stereo-imu", "mono-imu")
-DVI_SENSORS = ("mono-imu", "mono", "rgbd", "rgbd-imu")
+DVI_SENSORS = SENSORS
 SYSTEMS = ("classic", "dvi")
 DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 PROCESS_REPORT = "process_{}.json"
@@ -59,7 +59,7 @@ def _check_sensors(args, supported: tuple[str, ...]) -> None:
 def _open(args):
     from dvi_common.data.open import open_sequence
 
-    return open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=args.resolution)
+    return open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=args.resolution)
 
 
 def _transport(args, process: str):
@@ -156,8 +156,9 @@ def main_frontend(argv=None) -> int:
             _check_sensors(args, DVI_SENSORS)
             model, _ = load_network(args.weights, args.onnx)
             fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations)
-            return run_dvi_frontend(transport, model, seq.camera, fcfg,
-                                    idle_timeout_s=args.idle_timeout, use_depth=args.sensors.startswith("rgbd"))
+            right = seq.cameras[1] if args.sensors.startswith("stereo") else None
+            return run_dvi_frontend(transport, model, seq.camera, fcfg, idle_timeout_s=args.idle_timeout,
+                                    use_depth=args.sensors.startswith("rgbd"), right_camera=right)
         _check_sensors(args, CLASSIC_SENSORS)
         from frontend.classic_node import run_classic_frontend
 
@@ -189,8 +190,9 @@ def main_backend(argv=None) -> int:
             _check_sensors(args, DVI_SENSORS)
             noise = seq.imu_noise if inertial else None
             rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
+            right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_backend(transport, seq.camera, noise, rate, args.out, backend_config(args.window),
-                                   idle_timeout_s=args.idle_timeout)
+                                   idle_timeout_s=args.idle_timeout, right_camera=right)
         _check_sensors(args, CLASSIC_SENSORS)
         from backend.classic_node import run_classic_backend
 

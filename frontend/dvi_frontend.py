@@ -67,6 +67,7 @@ class _Keyframe:
     inp: torch.Tensor  # (cdim,h,w)
     app: torch.Tensor | None  # (adim,H,W)
     sent_app: bool = False
+    right_fmap: torch.Tensor | None = None  # (fdim,h,w) of the right image (stereo)
 
 
 class DviFrontend:
@@ -77,10 +78,15 @@ class DviFrontend:
         camera: the camera at the resolution of the images passed in (multiples of 8).
     """
 
-    def __init__(self, model, camera: PinholeCamera, config: DviFrontendConfig | None = None):
+    def __init__(self, model, camera: PinholeCamera, config: DviFrontendConfig | None = None,
+                 right_camera: PinholeCamera | None = None):
         self.model = model
         self.cfg = config or DviFrontendConfig()
         self.camera = camera
+        self.right_camera = right_camera
+        if right_camera is not None and not np.allclose(right_camera.K, camera.K, rtol=1e-6):
+            raise ValueError("stereo needs rectified cameras with one K (the EuRoC reader rectifies)")
+        self.T_bc1 = None if right_camera is None else torch.as_tensor(right_camera.T_bc, dtype=torch.float32)
         if camera.width % ENCODER_STRIDE or camera.height % ENCODER_STRIDE:
             raise ValueError(f"image size {camera.width}x{camera.height} must be a multiple of {ENCODER_STRIDE}")
         K = camera.K
@@ -95,16 +101,19 @@ class DviFrontend:
 
     # ------------------------------------------------------------------------------------ keyframes
     @torch.no_grad()
-    def add_frame(self, frame: int, t: float, image: np.ndarray) -> bool:
-        """Encode a grey uint8 image (H,W); keep it as a keyframe when it moved enough. Returns True if kept."""
-        if image.shape != (self.camera.height, self.camera.width):
-            raise ValueError(f"frame {frame}: image {image.shape} does not match the camera "
-                             f"{self.camera.height}x{self.camera.width}")
+    def add_frame(self, frame: int, t: float, image: np.ndarray, right_image: np.ndarray | None = None) -> bool:
+        """Encode a grey uint8 image (H,W) (and the right one of a stereo rig); keep it as a keyframe when it
+        moved enough. Returns True if kept."""
+        images = [image] if self.right_camera is None else [image, right_image]
+        for im in images:
+            if im is None or im.shape != (self.camera.height, self.camera.width):
+                raise ValueError(f"frame {frame}: image {None if im is None else im.shape} does not match the "
+                                 f"camera {self.camera.height}x{self.camera.width}")
         self.frames_seen += 1
-        x = torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32) / 255.0)[None, None]
+        x = torch.from_numpy(np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images]))[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
-                       None if enc.app is None else enc.app[0])
+                       None if enc.app is None else enc.app[0], right_fmap=enc.fmap[1] if len(images) > 1 else None)
         if self.keyframes:
             last = self.keyframes[-1]
             if kf.t - last.t < self.cfg.max_keyframe_gap_s and self._motion(last, kf) < self.cfg.keyframe_flow:
@@ -115,6 +124,8 @@ class DviFrontend:
         for prev in self.keyframes[max(0, n - 1 - self.cfg.radius):n - 1]:
             for a, b in ((prev, kf), (kf, prev)):
                 self.hidden[(a.frame, b.frame)] = a.net0.clone()
+        if kf.right_fmap is not None:  # the stereo edge: (i, i) is left i -> right i
+            self.hidden[(kf.frame, kf.frame)] = kf.net0.clone()
         return True
 
     def _motion(self, last: _Keyframe, new: _Keyframe) -> float:
@@ -170,15 +181,21 @@ class DviFrontend:
 
     def _run_edges(self, state, edges, hidden, by_frame, iteration, feature_metric, global_phase):
         index = {int(f): k for k, f in enumerate(state.frame_indices)}
+        K = len(index)
+        stereo = [a == b for a, b in edges]  # (i, i): left i -> right i
         ii = torch.tensor([index[a] for a, _ in edges])
-        jj = torch.tensor([index[b] for _, b in edges])
+        jj = torch.tensor([index[b] + (K if s else 0) for (_, b), s in zip(edges, stereo)])
         G, disps = self._geometry(state)
+        if any(stereo):  # right-camera poses after the left ones; only the left images own depth
+            T_wc1 = torch.as_tensor(state.T_wb, dtype=torch.float32) @ self.T_bc1
+            G = torch.cat([G, lie.inv(T_wc1)])
+            disps = torch.cat([disps, torch.ones_like(disps)])
         coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
         from .net.corr import CorrPyramid
 
         cfg = self.model.cfg
         f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
-        f2 = torch.stack([by_frame[b].fmap for _, b in edges])
+        f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
         corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
         coords0 = coords_grid(self.h, self.w, coords1.dtype)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
@@ -200,7 +217,8 @@ class DviFrontend:
             frames[0], frames[1], target.numpy().astype(np.float32),
             w_r.permute(0, 2, 3, 1).numpy().astype(np.float32),
             w_f[:, 0].numpy().astype(np.float32) if feature_metric else None, appearance,
-            None if global_phase else w_u.numpy().astype(np.float32), global_phase=global_phase)
+            None if global_phase else w_u.numpy().astype(np.float32), global_phase=global_phase,
+            jj_camera=np.array(stereo, np.int64) if any(stereo) else None)
 
     def _geometry(self, state: StatePayload) -> tuple[torch.Tensor, torch.Tensor]:
         """Camera-from-world poses (K,4,4) and inverse depths (K,h,w) of a state's keyframes."""
@@ -216,6 +234,7 @@ class DviFrontend:
         frames = [int(f) for f in state.frame_indices if int(f) in self.archive]
         r = self.cfg.radius
         edges = {(a, b) for i, a in enumerate(frames) for b in frames[max(0, i - r):i + r + 1] if a != b}
+        edges |= {(a, a) for a in frames if self.archive[a].right_fmap is not None}  # stereo edges
         n = len(frames)
         if n <= r + 1:
             return sorted(edges)
@@ -277,9 +296,11 @@ class DviFrontendSession:
         self.state: StatePayload | None = None
         self.sent = 0
 
-    def add_frame(self, frame: int, t: float, image: np.ndarray, depth: np.ndarray | None = None) -> bool:
-        """Process one frame (``depth``: (H,W) metres from an RGB-D sensor, or None); True if it became a keyframe."""
-        if not self.fe.add_frame(frame, t, image):
+    def add_frame(self, frame: int, t: float, image: np.ndarray, depth: np.ndarray | None = None,
+                  right_image: np.ndarray | None = None) -> bool:
+        """Process one frame (``depth``: (H,W) metres from an RGB-D sensor; ``right_image``: the stereo rig's
+        right image); True if it became a keyframe."""
+        if not self.fe.add_frame(frame, t, image, right_image):
             self.pending.append(float(t))
             return False
         observed = None if depth is None else grid_inverse_depth(depth)

@@ -26,10 +26,11 @@ STATE_TIMEOUT_S = 120.0  # one backend solve; far above the seconds it takes
 
 def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFrontendConfig | None = None,
                      idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0,
-                     state_timeout_s: float = STATE_TIMEOUT_S, use_depth: bool = False) -> dict:
+                     state_timeout_s: float = STATE_TIMEOUT_S, use_depth: bool = False,
+                     right_camera: PinholeCamera | None = None) -> dict:
     """Process frames until the player has finished and every frame it sent is handled (``use_depth``:
     RGB-D, the frames' depth maps become inverse-depth measurements of the keyframes)."""
-    fe = DviFrontend(model, camera, config)
+    fe = DviFrontend(model, camera, config, right_camera=right_camera)
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, downstream=(DOWNSTREAM,), idle_timeout_s=idle_timeout_s)
     frames = transport.subscribe(TOPIC_FRAMES)
     states = transport.subscribe(TOPIC_STATE)
@@ -64,9 +65,12 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
                 log.error("frame %d has no image from %s: skipped", msg.frame_index, camera.name)
             elif use_depth and msg.depth is None:
                 log.error("frame %d has no depth map (RGB-D run): skipped", msg.frame_index)
+            elif right_camera is not None and right_camera.name not in msg.images:
+                log.error("frame %d has no image from %s (stereo run): skipped", msg.frame_index, right_camera.name)
             else:
                 keyframes += session.add_frame(msg.frame_index, msg.header.stamp, image,
-                                               msg.depth if use_depth else None)
+                                               msg.depth if use_depth else None,
+                                               msg.images.get(right_camera.name) if right_camera else None)
             done += 1
             life.report_progress(done)
         session.finish()

@@ -25,10 +25,11 @@ def _grid_disp(depth: np.ndarray) -> np.ndarray:
 
 
 class _World:
-    def __init__(self, seed=5, n=12, motion="slow"):
+    def __init__(self, seed=5, n=12, motion="slow", stereo=False):
         self.world = SyntheticWorld(SynthConfig(seed=seed, duration=n * KEYFRAME_GAP_S + 1.0, motion=motion,
-                                                width=64, height=48))
+                                                width=64, height=48, stereo=stereo))
         self.cam = self.world.cameras[0]
+        self.right = self.world.cameras[1] if stereo else None
         self.times = START_TIME_NS * 1e-9 + 0.3 + KEYFRAME_GAP_S * np.arange(n)
         self.T_wb = self.world.body_pose(self.times)
         self.vel = self.world.trajectory.position(self.world.local_time(self.times), 1)
@@ -169,3 +170,35 @@ def test_global_phase_refines_every_keyframe_in_batch():
     rmse = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
     assert err.max() < err_online.max() and rmse(err) < rmse(err_online), (err, err_online)
     assert np.allclose(state.T_wb, glob.T)
+
+
+def test_visual_only_stereo_recovers_metric_scale():
+    """No IMU, no depth sensor: stereo edges (left -> right of each keyframe, the rig's baseline) give the
+    scale that a mono window cannot have."""
+    w = _World(seed=7, n=10, stereo=True)
+    T_cw_r = np.linalg.inv(w.T_wb @ w.right.T_bc)
+    results = {}
+    for stereo in (True, False):
+        be = DenseVioBackend(w.cam, None, config=DenseVioConfig(window=5), right_camera=w.right if stereo else None)
+        rng = np.random.default_rng(3)
+        for k, t in enumerate(w.times):
+            be.add_keyframe(k, t, np.full(w.disp[0].shape, DISP_INIT), T_wb=w.T_wb[0] if k == 0 else None)
+            frames = [int(f) for f in be.state().frame_indices]
+            for it in range(3):
+                pk = w.packet(frames, rng, seq=k * 10 + it) if len(frames) > 1 else None
+                if stereo:  # plus the stereo edge of every window keyframe
+                    st = np.stack([project(w.T_cw[f], T_cw_r[f], w.disp[f], w.intr)[0] for f in frames])
+                    st += 0.05 * rng.standard_normal(st.shape)
+                    ii = np.concatenate([pk.ii, frames]) if pk else np.array(frames)
+                    tg = np.concatenate([pk.target, st.astype(np.float32)]) if pk else st.astype(np.float32)
+                    cams = np.concatenate([np.zeros(len(pk.ii), np.int64), np.ones(len(frames), np.int64)]) \
+                        if pk else np.ones(len(frames), np.int64)
+                    pk = DenseFactorPacketPayload(Header("factors", k * 10 + it, float(t)), 0, ii,
+                                                  np.concatenate([pk.jj, frames]) if pk else np.array(frames), tg,
+                                                  np.ones_like(tg), jj_camera=cams)
+                if pk is not None:
+                    be.apply_packet(pk)
+        traj = be.keyframe_trajectory()
+        results[stereo] = np.linalg.norm(traj.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1).max()
+    assert results[True] < 0.05, results  # metres, no scale alignment
+    assert results[False] > 3 * results[True], results  # mono: only a loose prior holds the scale

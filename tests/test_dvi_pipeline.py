@@ -68,7 +68,7 @@ def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--out",
                         str(tmp_path / "x"), "--weights", str(weights), "--sequential", "--sensors", "stereo-imu"],
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode == 2 and "mono-imu" in r.stderr
+    assert r.returncode == 2 and "needs two cameras" in r.stderr  # the fixture is a mono recording
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "classic", "--out",
                         str(tmp_path / "y"), "--sequential", "--sensors", "rgbd"], capture_output=True, text=True,
                        timeout=300)
@@ -185,3 +185,28 @@ def test_global_graph_links_revisited_places(sequence):
     assert (0, 3) not in edges and (2, 5) not in edges  # far apart: no spatial edge
     packet = fe.iterate_global(state, sorted(edges))
     assert packet.global_phase and len(packet.ii) == len(edges) and packet.imu_weight is None
+
+
+@pytest.fixture(scope="module")
+def stereo_sequence(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dvi_stereo")
+    write_asl(SynthConfig(seed=13, duration=1.5, motion="fast", width=64, height=48, stereo=True), root / "seq",
+              workers=1, progress=False)
+    return root / "seq"
+
+
+@pytest.mark.parametrize("sensors", ["stereo", "stereo-imu"])
+def test_stereo_runs_with_stereo_edges(sequence, stereo_sequence, tmp_path, sensors):
+    _, weights = sequence
+    seq = open_sequence(stereo_sequence, stereo=True, resolution=(64, 48))
+    out = tmp_path / sensors
+    run_dvi_sequential(seq, out, str(weights), window=4, iterations=1, max_frames=12, sensors=sensors,
+                       global_iterations=1)
+    traj = read_tum(out / "trajectory.tum")
+    assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
+    torch.manual_seed(0)
+    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0),
+                     right_camera=seq.cameras[1])
+    f = seq.frame(0)
+    fe.add_frame(0, float(seq.frame_times[0]), f.images[seq.camera.name], f.images[seq.cameras[1].name])
+    assert (0, 0) in fe.hidden  # the left -> right edge of the keyframe

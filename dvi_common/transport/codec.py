@@ -232,6 +232,8 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
     if p.observed_depth is not None:
         array_to_proto(p.observed_depth, m.observed_depth)
     m.global_phase = bool(p.global_phase)
+    if p.jj_camera is not None:
+        array_to_proto(p.jj_camera, m.jj_camera)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -242,7 +244,7 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         "target": (p.target, ("E", "h", "w", 2)), "weight": (p.weight, ("E", "h", "w", 2)),
         "feature_weight": (fw, fw_spec), "imu_weight": (p.imu_weight, ("E",)),
         "new_keyframe_depth": (p.new_keyframe_depth, ("h", "w")), "pose_times": (p.pose_times, ("F",)),
-        "observed_depth": (p.observed_depth, ("h", "w")),
+        "observed_depth": (p.observed_depth, ("h", "w")), "jj_camera": (p.jj_camera, ("E",)),
     })
     if p.observed_depth is not None and p.new_keyframe is None:
         raise InvalidPayload("observed_depth belongs to a new keyframe")
@@ -250,6 +252,8 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         raise InvalidPayload("new_keyframe and new_keyframe_depth come together")
     _check_integer("ii", p.ii)
     _check_integer("jj", p.jj)
+    if p.jj_camera is not None:
+        _check_integer("jj_camera", p.jj_camera)
     for k, a in p.appearance.items():
         _check_ndim(f"appearance[{k}]", np.asarray(a), (3,))
 
@@ -271,6 +275,7 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         pose_times=_optional(m, "pose_times"),
         observed_depth=_optional(m, "observed_depth"),
         global_phase=bool(m.global_phase),
+        jj_camera=_optional(m, "jj_camera"),
     )
     _factors_check(p)
     return p
