@@ -27,10 +27,10 @@ IMU_WAIT_S = 10.0  # how long a packet waits for the IMU samples it needs (the p
 
 def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_rate_hz: float, out_dir: str | Path,
                     config: DenseVioConfig | None = None, idle_timeout_s: float = 60.0,
-                    right_camera: PinholeCamera | None = None) -> dict:
+                    right_camera: PinholeCamera | None = None, solver: str = "lm") -> dict:
     """Run until the frontend finished and all its packets are handled; returns counts."""
     out = Path(out_dir)
-    be = DenseVioBackend(camera, imu_noise, imu_rate_hz, config, right_camera=right_camera)
+    be = DenseVioBackend(camera, imu_noise, imu_rate_hz, config, right_camera=right_camera, solver=solver)
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     factors = transport.subscribe(TOPIC_FACTORS)
     imu = transport.subscribe(TOPIC_IMU)

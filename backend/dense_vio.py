@@ -30,7 +30,7 @@ from .dense_factor import DenseVisualFactor
 from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_source
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
-from .window_solvers import LmWindow, SolverOptions, copy_state
+from .window_solvers import Isam2Window, LmWindow, SolverOptions, copy_state
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ of their first keyframe, priors are negative."""
 PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
 WEAK_PRIOR_HANDLE = -1000  # - n: visual-only keyframe n's weak prior at its starting guess
 WEAK_POSE_SIGMA = (1.0, 10.0)  # rad, m: only keeps a keyframe's pose determined before its edges arrive
+SOLVERS = ("lm", "isam2")  # the window: batch LM with marginal priors, or iSAM2 fixed-lag smoothing
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
@@ -93,12 +94,14 @@ class DenseVioBackend:
         camera: the network-resolution camera (K of the full-resolution images the frontend sees, T_bc).
         imu_noise: continuous-time IMU noise, or None for a visual-only window (poses only; the first pose
             fixes the gauge, measured depth or a loose first-keyframe depth prior the scale);
+        solver: ``lm`` or ``isam2`` for the window (the global phase is always batch LM);
         imu_rate_hz: nominal IMU rate (gap detection); right_camera: the right camera of a rectified stereo rig
             (its images are edge targets of the left images, which own the inverse depth; the baseline gives scale).
     """
 
     def __init__(self, camera: PinholeCamera, imu_noise: ImuNoise | None, imu_rate_hz: float | None = None,
-                 config: DenseVioConfig | None = None, right_camera: PinholeCamera | None = None):
+                 config: DenseVioConfig | None = None, right_camera: PinholeCamera | None = None,
+                 solver: str = "lm"):
         self.cfg = config or DenseVioConfig()
         self.camera = camera
         self.T_bc = camera.T_bc
@@ -112,7 +115,11 @@ class DenseVioBackend:
         self.inertial = imu_noise is not None
         self.params = preintegration_params(imu_noise) if self.inertial else None
         self.imu = ImuBuffer(imu_rate_hz or 200.0)
-        self.window = LmWindow(SolverOptions(window=self.cfg.window, lm_iterations=self.cfg.lm_iterations))
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}")
+        opts = SolverOptions(window=self.cfg.window, lm_iterations=self.cfg.lm_iterations)
+        self.window = LmWindow(opts) if solver == "lm" else Isam2Window(opts)
+        self.solver = solver
         self.values = gtsam.Values()
         self.active: dict[int, _Keyframe] = {}  # by keyframe number n
         self.by_frame: dict[int, int] = {}  # frame index -> n (window keyframes)

@@ -92,6 +92,7 @@ class Isam2Window(_WindowBase):
         self._fallback: LmWindow | None = None
         self.fallbacks = 0
         self.rebuilds = 0
+        self.retired = gtsam.Values()  # states of marginalised keyframes (their estimate before the last update)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -110,6 +111,10 @@ class Isam2Window(_WindowBase):
         """
         if self._fallback is not None:
             return self._fallback.update(k, values, factors, remove)
+        remove = list(remove) + [h for h in factors if h in self._slots and h not in remove]  # replaced
+        slots = [self._slots.pop(h) for h in remove if h in self._slots]
+        for h in remove:
+            self._keys.pop(h, None), self._factors.pop(h, None)
         handles = list(factors)
         graph = gtsam.NonlinearFactorGraph()
         for h in handles:
@@ -117,9 +122,6 @@ class Isam2Window(_WindowBase):
             self._keys[h] = frozenset(factors[h].keys())
             self._factors[h] = factors[h]
         stamps = {key: float(k) for key in values.keys()}
-        slots = [self._slots.pop(h) for h in remove if h in self._slots]
-        for h in remove:
-            self._keys.pop(h, None), self._factors.pop(h, None)
         try:
             self._smoother.update(graph, values, stamps, slots)
             for h, slot in zip(handles, self._smoother.getISAM2Result().getNewFactorsIndices()):
@@ -136,6 +138,9 @@ class Isam2Window(_WindowBase):
             self._keyframes.append(k)
         marg = [j for j in self._keyframes if j <= k - self.options.window]
         marg_keys = set().union(*[keyframe_keys(j) for j in marg]) if marg else set()
+        for key in marg_keys:
+            if self._estimate.exists(key):
+                copy_state(self._estimate, self.retired, key)
         consumed = self._consumed(marg_keys)
         for h in consumed:
             self._keys.pop(h), self._slots.pop(h, None), self._factors.pop(h, None)
@@ -235,6 +240,7 @@ class Isam2Window(_WindowBase):
         lm._marginals = list(self._marginals)
         lm._keyframes = list(self._keyframes)
         lm._values = gtsam.Values(self._estimate)
+        lm.retired = self.retired
         self._fallback = lm
         return lm.update(k, new_values, {}, [])
 

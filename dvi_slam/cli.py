@@ -223,7 +223,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
-    opt = RunOptions(system="dvi", sensors=args.sensors, solver="lm", window=args.window, resolution=resolution,
+    opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
                      global_iterations=args.global_iterations)
@@ -233,7 +233,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
         if args.sequential:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
-                                        global_iterations=args.global_iterations)
+                                        global_iterations=args.global_iterations, solver=args.solver)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -249,7 +249,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
         print(json.dumps(metrics))
     else:
         ate = metrics.get("ate_rmse")
-        print(f"dvi {args.sensors}: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
+        print(f"dvi {args.sensors} {args.solver}: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
               f"ATE {'n/a' if ate is None else f'{ate:.4f} m'}, RTF {metrics['rtf']}; outputs in {out}")
     return 0
 

@@ -56,7 +56,7 @@ GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
-                       global_iterations: int = 0) -> dict:
+                       global_iterations: int = 0, solver: str = "lm") -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -77,7 +77,8 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
                      right_camera=right)
     rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
-    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window), right_camera=right)
+    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window), right_camera=right,
+                         solver=solver)
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))

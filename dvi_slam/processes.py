@@ -192,7 +192,7 @@ def main_backend(argv=None) -> int:
             rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_backend(transport, seq.camera, noise, rate, args.out, backend_config(args.window),
-                                   idle_timeout_s=args.idle_timeout, right_camera=right)
+                                   idle_timeout_s=args.idle_timeout, right_camera=right, solver=args.solver)
         _check_sensors(args, CLASSIC_SENSORS)
         from backend.classic_node import run_classic_backend
 

@@ -54,8 +54,8 @@ class _World:
                                         np.ones_like(tgt, dtype=np.float32))
 
 
-def _run(w: _World, window: int, iterations: int = 3):
-    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=window))
+def _run(w: _World, window: int, iterations: int = 3, solver: str = "lm"):
+    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=window), solver=solver)
     rng = np.random.default_rng(0)
     k_imu = 0
     for k, t in enumerate(w.times):
@@ -70,9 +70,10 @@ def _run(w: _World, window: int, iterations: int = 3):
     return be, state
 
 
-def test_oracle_correspondences_recover_the_trajectory_through_marginalisation():
+@pytest.mark.parametrize("solver", ["lm", "isam2"])
+def test_oracle_correspondences_recover_the_trajectory_through_marginalisation(solver):
     w = _World()
-    be, state = _run(w, window=5)
+    be, state = _run(w, window=5, solver=solver)
     traj = be.keyframe_trajectory()
     assert len(traj.t) == len(w.times) and np.allclose(traj.t, w.times)
     err = np.linalg.norm(traj.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
