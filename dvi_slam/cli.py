@@ -255,7 +255,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Generate the built-in synthetic sequence (once) and run the classic system on it."""
+    """Generate the built-in synthetic sequence (once) and run the classic (default) or the learned system."""
     out = Path(args.out)
     seq_dir = out / f"synth_seed{args.seed}_{args.motion}"
     if not (seq_dir / "mav0").is_dir():
@@ -264,8 +264,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                           quiet=True))
         if rc:
             return rc
-    run_args = argparse.Namespace(dataset=str(seq_dir), system="classic", sensors=args.sensors, solver=args.solver,
-                                  window=10, resolution=(376, 240), out=str(out / f"run_{args.sensors}_{args.solver}"),
+    if args.system == "dvi":
+        sensors = args.sensors or "mono-imu"
+        run_args = argparse.Namespace(dataset=str(seq_dir), system="dvi", sensors=sensors, solver=args.solver,
+                                      window=8, resolution=None, out=str(out / f"run_dvi_{sensors}_{args.solver}"),
+                                      sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json,
+                                      weights=args.weights, iterations=4, global_iterations=0, onnx=None)
+        return cmd_run(run_args)
+    sensors = args.sensors or "stereo-imu"
+    run_args = argparse.Namespace(dataset=str(seq_dir), system="classic", sensors=sensors, solver=args.solver,
+                                  window=10, resolution=(376, 240), out=str(out / f"run_{sensors}_{args.solver}"),
                                   sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json)
     return cmd_run(run_args)
 
@@ -329,12 +337,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_run)
 
-    d = sub.add_parser("demo", help="generate the built-in synthetic sequence and run the classic VIO on it")
+    d = sub.add_parser("demo", help="generate the built-in synthetic sequence and run a system on it")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--duration", type=float, default=30.0)
     d.add_argument("--motion", choices=["slow", "fast"], default="slow")
-    d.add_argument("--sensors", choices=["stereo-imu", "mono-imu"], default="stereo-imu")
+    d.add_argument("--system", choices=["classic", "dvi"], default="classic")
+    d.add_argument("--weights", default=None, help="dvi: network checkpoint (e.g. checkpoints/stage1/last.pt)")
+    d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
+                   help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
