@@ -6,7 +6,7 @@ import logging
 from pathlib import Path
 
 from dvi_common.data.types import ImuNoise, PinholeCamera
-from dvi_common.pipeline.lifecycle import ERROR, FINISHED, Lifecycle
+from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage
 from dvi_common.trajectory_io import TumWriter, write_tum
 from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_IMU, TOPIC_STATE
 
@@ -45,8 +45,8 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
                 emit(backend.add_imu(float(t), g, a))
         return got
 
-    try:
-        while not life.upstream_done(handled):
+    with stage(life, lambda: handled, writer, features, imu):
+        while not life.upstream_done(handled):  # two inputs: the IMU is drained between feature packets
             if drain_imu():
                 life.touch()
             msg = features.recv(timeout=life.poll_s)
@@ -68,14 +68,6 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
         keyframes = backend.keyframe_trajectory()
         write_tum(out / KEYFRAMES_FILE, keyframes)
         life.announce(FINISHED, handled, f"keyframes={len(keyframes)}")
-    except Exception as exc:
-        life.announce(ERROR, handled, str(exc))
-        raise
-    finally:
-        writer.close()
-        features.close()
-        imu.close()
-        life.close()
     log.info("backend: %d frames handled, %d poses written, %d keyframes", handled, writer.count, len(keyframes))
     return {"frames": handled, "poses_written": writer.count, "keyframes": len(keyframes),
             "initialised_by": backend.initialised_by}

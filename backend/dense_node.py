@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dvi_common.data.types import ImuNoise, PinholeCamera
 from dvi_common.payloads import Header
-from dvi_common.pipeline.lifecycle import ERROR, FINISHED, Lifecycle
+from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage
 from dvi_common.trajectory_io import TumWriter, write_tum
 from dvi_common.transport.base import TOPIC_FACTORS, TOPIC_IMU, TOPIC_STATE
 
@@ -51,8 +51,8 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
         while be.imu.t_last < t_needed and time.monotonic() < t_end:
             drain_imu(timeout=life.poll_s)
 
-    try:
-        while not life.upstream_done(handled):
+    with stage(life, lambda: handled, writer, factors, imu):
+        while not life.upstream_done(handled):  # two inputs: the IMU is drained between factor packets
             drain_imu()
             msg = factors.recv(timeout=life.poll_s)
             if msg is None:
@@ -75,14 +75,6 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
         if (glob := be.global_trajectory()) is not None:
             write_tum(out / GLOBAL_FILE, glob)
         life.announce(FINISHED, handled)
-    except Exception as exc:
-        life.announce(ERROR, handled, str(exc))
-        raise
-    finally:
-        writer.close()
-        factors.close()
-        imu.close()
-        life.close()
     n_kf = 0 if keyframes is None else len(keyframes.t)
     log.info("backend: %d packets handled, %d poses written, %d keyframes", handled, writer.count, n_kf)
     return {"packets": handled, "poses_written": writer.count, "keyframes": n_kf}

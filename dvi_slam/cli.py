@@ -190,17 +190,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     except RunFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.code if exc.code == EXIT_BAD_INPUT else 1
-    metrics = evaluate_run(seq, out, opt, timing, args.sequential)
+    return _report_run(args, evaluate_run(seq, out, opt, timing, args.sequential), out)
+
+
+def _report_run(args: argparse.Namespace, metrics: dict, out: Path) -> int:
+    """Print a finished run's metrics (a line, or JSON); exit code 1 if it produced no pose."""
     if metrics["frames"] == 0:
-        print(f"error: the {args.system} backend never initialised: no poses (see {out})", file=sys.stderr)
+        print(f"error: the {args.system} backend wrote no poses (see {out})", file=sys.stderr)
         return 1
     if args.json:
         print(json.dumps(metrics))
     else:
         ate = metrics.get("ate_rmse")
         print(f"{args.system} {args.sensors} {args.solver}: {metrics['frames']} frames, {metrics['keyframes']} "
-              f"keyframes, ATE {'n/a' if ate is None else f'{ate:.4f} m'}, "
-              f"RTF {metrics['rtf']}; outputs in {out}")
+              f"keyframes, ATE {'n/a' if ate is None else f'{ate:.4f} m'}, RTF {metrics['rtf']}; outputs in {out}")
     return 0
 
 
@@ -210,7 +213,6 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
     from .dvi_run import load_network, run_dvi_sequential
     from .run import RunFailed, RunOptions, evaluate_run, launch
-
 
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
@@ -242,16 +244,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     metrics = evaluate_run(seq, out, opt, timing, args.sequential)
     metrics["weights"] = args.weights or "untrained"
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    if metrics["frames"] == 0:
-        print(f"error: the dvi backend wrote no poses (see {out})", file=sys.stderr)
-        return 1
-    if args.json:
-        print(json.dumps(metrics))
-    else:
-        ate = metrics.get("ate_rmse")
-        print(f"dvi {args.sensors} {args.solver}: {metrics['frames']} frames, {metrics['keyframes']} keyframes, "
-              f"ATE {'n/a' if ate is None else f'{ate:.4f} m'}, RTF {metrics['rtf']}; outputs in {out}")
-    return 0
+    return _report_run(args, metrics, out)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ import logging
 
 from dvi_common.data.types import Frame, PinholeCamera
 from dvi_common.payloads import Header
-from dvi_common.pipeline.lifecycle import ERROR, FINISHED, Lifecycle
+from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage, upstream_messages
 from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_FRAMES
 
 from .classic import ClassicFrontend, ClassicFrontendConfig
@@ -32,13 +32,8 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
     if not transport.wait_for_subscribers(TOPIC_FEATURES, 1, timeout=wait_subscribers_s):
         raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FEATURES}' after {wait_subscribers_s:.0f} s")
     done = 0
-    try:
-        while not life.upstream_done(done):
-            msg = frames.recv(timeout=life.poll_s)
-            if msg is None:
-                life.check_alive()
-                continue
-            life.touch()
+    with stage(life, lambda: done, frames):
+        for msg in upstream_messages(life, frames, lambda: done):
             frame = Frame(msg.frame_index, msg.header.stamp, msg.images, msg.depth)
             payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
             life.wait_for_credit(done)
@@ -47,11 +42,5 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
             life.report_progress(done)
         life.announce(FINISHED, done)
         life.wait_drained(done)
-    except Exception as exc:
-        life.announce(ERROR, done, str(exc))
-        raise
-    finally:
-        frames.close()
-        life.close()
     log.info("frontend: processed %d frames", done)
     return done

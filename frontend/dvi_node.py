@@ -11,7 +11,7 @@ import logging
 import time
 
 from dvi_common.data.types import PinholeCamera
-from dvi_common.pipeline.lifecycle import ERROR, FINISHED, DownstreamFailure, Lifecycle
+from dvi_common.pipeline.lifecycle import FINISHED, DownstreamFailure, Lifecycle, stage, upstream_messages
 from dvi_common.transport.base import TOPIC_FACTORS, TOPIC_FRAMES, TOPIC_STATE
 
 from .dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
@@ -53,13 +53,8 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
 
     session = DviFrontendSession(fe, exchange)
     done = keyframes = 0
-    try:
-        while not life.upstream_done(done):
-            msg = frames.recv(timeout=life.poll_s)
-            if msg is None:
-                life.check_alive()
-                continue
-            life.touch()
+    with stage(life, lambda: done, frames, states):
+        for msg in upstream_messages(life, frames, lambda: done):
             image = msg.images.get(camera.name)
             if image is None:
                 log.error("frame %d has no image from %s: skipped", msg.frame_index, camera.name)
@@ -76,12 +71,5 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
         session.finish()
         life.announce(FINISHED, session.sent)
         life.wait_drained(session.sent)
-    except Exception as exc:
-        life.announce(ERROR, done, str(exc))
-        raise
-    finally:
-        frames.close()
-        states.close()
-        life.close()
     log.info("frontend: %d frames, %d keyframes, %d packets", done, keyframes, session.sent)
     return {"frames": done, "keyframes": keyframes, "packets": session.sent}

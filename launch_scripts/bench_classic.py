@@ -15,16 +15,14 @@ import sys
 import time
 from pathlib import Path
 
+from dvi_slam.bench import markdown_table, run_cli_json
+
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
 
 def _run(dataset: Path, out: Path, sensors: str, solver: str, sequential: bool) -> dict:
-    cmd = [sys.executable, "-m", "dvi_slam.cli", "run", str(dataset), "--system", "classic", "--sensors", sensors,
-           "--solver", solver, "--out", str(out), "--json"] + (["--sequential"] if sequential else [])
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    if r.returncode != 0:
-        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"}
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    return run_cli_json(["run", str(dataset), "--system", "classic", "--sensors", sensors, "--solver", solver,
+                         "--out", str(out), "--json"] + (["--sequential"] if sequential else []), timeout_s=1800)
 
 
 def main() -> None:
@@ -55,15 +53,9 @@ def main() -> None:
             print(json.dumps(rows[-1]), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "runs": rows}, indent=2) + "\n")
-    print("\n| dataset | sensors | solver | ATE (m) | ATE Sim(3) (m) | frames | keyframes | RTF |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        if "error" in r:
-            print(f"| {r['dataset']} | {r['sensors']} | {r['solver']} | failed: {r['error']} | | | | |")
-            continue
-        f = lambda k: "n/a" if r.get(k) is None else f"{r[k]:.3f}"  # noqa: E731
-        print(f"| {r['dataset']} | {r['sensors']} | {r['solver']} | {f('ate_rmse')} | {f('ate_scale_rmse')} | "
-              f"{r['frames']} | {r['keyframes']} | {r['rtf']} |")
+    print("\n" + markdown_table(rows, ["dataset", "sensors", "solver"],
+                                [("ate_rmse", "ATE (m)"), ("ate_scale_rmse", "ATE Sim(3) (m)"), ("frames", "frames"),
+                                 ("keyframes", "keyframes"), ("rtf", "RTF")]))
 
 
 if __name__ == "__main__":

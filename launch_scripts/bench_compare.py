@@ -20,20 +20,19 @@ import sys
 import time
 from pathlib import Path
 
+from dvi_slam.bench import markdown_table, run_cli_json
+
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
 
 def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: bool) -> dict:
-    cmd = [sys.executable, "-m", "dvi_slam.cli", "run", str(dataset), "--system", system, "--sensors", "mono-imu",
-           "--solver", "lm", "--out", str(out), "--json"]
+    cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
+           "--json"]
     if system == "dvi" and weights:
         cmd += ["--weights", weights]
     if not processes:
         cmd.append("--sequential")
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
-    if r.returncode != 0:
-        return {"error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f"exit {r.returncode}"}
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    return run_cli_json(cmd)
 
 
 def main() -> None:
@@ -65,15 +64,9 @@ def main() -> None:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "weights": args.weights,
                                           "runs": rows}, indent=2) + "\n")
-    print("\n| dataset | system | ATE (m) | ATE Sim(3) (m) | frames | keyframes | RTF |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        if "error" in r:
-            print(f"| {r['dataset']} | {r['system']} | failed: {r['error']} | | | | |")
-            continue
-        f = lambda k: "n/a" if r.get(k) is None else f"{r[k]:.3f}"  # noqa: E731
-        print(f"| {r['dataset']} | {r['system']} | {f('ate_rmse')} | {f('ate_scale_rmse')} | {r['frames']} | "
-              f"{r['keyframes']} | {r['rtf']} |")
+    print("\n" + markdown_table(rows, ["dataset", "system"],
+                                [("ate_rmse", "ATE (m)"), ("ate_scale_rmse", "ATE Sim(3) (m)"), ("frames", "frames"),
+                                 ("keyframes", "keyframes"), ("rtf", "RTF")]))
 
 
 if __name__ == "__main__":

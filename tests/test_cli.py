@@ -79,3 +79,13 @@ def test_bad_input_exits_with_clear_error(tmp_path):
     assert r.returncode == EXIT_BAD_INPUT and f"{unordered}:3" in r.stderr
     r = _cli("synth", str(tmp_path / "x"), "--duration", "-1")
     assert r.returncode == EXIT_BAD_INPUT
+
+
+def test_bench_helpers(tmp_path):
+    from dvi_slam.bench import markdown_table, run_cli_json
+
+    table = markdown_table([{"d": "a", "x": 0.12345, "n": 7}, {"d": "b", "error": "boom"}], ["d"],
+                           [("x", "X (m)"), ("n", "N")])
+    assert table.splitlines() == ["| d | X (m) | N |", "|---|---|---|", "| a | 0.123 | 7 |", "| b | failed: boom |  |"]
+    out = run_cli_json(["info", str(tmp_path / "missing"), "--json"], timeout_s=120)
+    assert "error" in out and "missing" in out["error"]

@@ -17,6 +17,8 @@ from __future__ import annotations
 import logging
 import re
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 from ..payloads import Header, StatusPayload
 from ..transport.base import TOPIC_STATUS
@@ -167,3 +169,31 @@ class Lifecycle:
 
     def close(self) -> None:
         self._status.close()
+
+
+def upstream_messages(life: Lifecycle, subscription, handled: Callable[[], int]) -> Iterator:
+    """Messages of ``subscription`` until upstream has finished and ``handled()`` reached its count; between
+    messages the upstream's liveness and the idle timeout are checked (raising UpstreamFailure)."""
+    while not life.upstream_done(handled()):
+        msg = subscription.recv(timeout=life.poll_s)
+        if msg is None:
+            life.check_alive()
+            continue
+        life.touch()
+        yield msg
+
+
+@contextmanager
+def stage(life: Lifecycle, count: Callable[[], int], *closables) -> Iterator[None]:
+    """Run a pipeline stage's loop: an exception is announced as this process's ERROR status (with the count
+    reached) before it propagates; subscriptions / writers in ``closables`` and the lifecycle are closed
+    whatever happens."""
+    try:
+        yield
+    except Exception as exc:
+        life.announce(ERROR, count(), str(exc))
+        raise
+    finally:
+        for c in closables:
+            c.close()
+        life.close()
