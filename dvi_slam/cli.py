@@ -85,6 +85,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                              device=args.device, data=args.data)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
+    if trainer.dist.enabled:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+        if not trainer.dist.is_main:
+            return 0
     if not args.no_plot:
         from frontend.train.plots import plot_training_log
 

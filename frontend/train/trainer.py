@@ -24,6 +24,7 @@ from ..device import resolve_device
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
 from .data import TRAIN_SEED_START, synthetic_clip
+from .distributed import ClipForward, all_finite, init_from_env
 from .losses import LossWeights, clip_loss
 
 log = logging.getLogger(__name__)
@@ -158,6 +159,13 @@ class Trainer:
             self.model.load_state_dict(prev["model"])
         self.model.to(self.device)
         params = set_trainable(self.model, train_cfg.stage)
+        self.dist = init_from_env(self.device)
+        self.forward = ClipForward(self.model, self._clip_loss)
+        if self.dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            dev_ids = [self.device.index or 0] if self.device.type == "cuda" else None
+            self.forward = DistributedDataParallel(self.forward, device_ids=dev_ids, find_unused_parameters=True)
         self.opt = torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
         # the learning rate is a pure function of the step (warm-up, then linear decay to zero at
         # ``steps``), so resuming needs no scheduler state and a changed ``--steps`` is honoured
@@ -197,28 +205,39 @@ class Trainer:
     def fm_mode(self) -> str:
         return "off" if self.cfg.stage == 1 else "learned"
 
-    def train_step(self) -> dict:
+    def clip_seed(self) -> int:
+        """World seed of this rank's clip at the current step."""
+        return self.cfg.base_seed + self.step * self.dist.world + self.dist.rank
+
+    def _clip_loss(self, model, clip):
         c = self.cfg
         vi = c.stage == 3
         n_fixed = 1 if vi else c.n_fixed
-        if self.sampler is not None:
-            clip = self.sampler.clip(c.base_seed + self.step, n_fixed, with_imu=vi)
-        else:
-            clip = synthetic_clip(c.base_seed + self.step, c.width, c.height, c.frames, c.edge_radius, n_fixed,
-                                  with_imu=vi)
-        clip = clip.to(self.device)
-        self.model.train()
-        res = run_clip(self.model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
+        res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
                        imu_mode="learned" if vi else "off", vel0=clip.vel0)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
-        loss, metrics = clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj,
-                                  res.app, weights)
+        return clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app, weights)
+
+    def train_step(self) -> dict:
+        c = self.cfg
+        vi = c.stage == 3
+        n_fixed = 1 if vi else c.n_fixed
+        if self.sampler is not None:
+            clip = self.sampler.clip(self.clip_seed(), n_fixed, with_imu=vi)
+        else:
+            clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, n_fixed, with_imu=vi)
+        clip = clip.to(self.device)
+        self.model.train()
+        loss, metrics = self.forward(clip)
         self.opt.zero_grad(set_to_none=True)
-        if not torch.isfinite(loss):
+        if not all_finite(loss, self.dist):
             log.warning("step %d: non-finite loss, skipped", self.step)
+            if self.dist.enabled:  # every rank must still take part in DDP's gradient exchange
+                (torch.nan_to_num(loss) * 0.0).backward()
+                self.opt.zero_grad(set_to_none=True)
             return {"loss": float("nan"), **metrics}
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
@@ -226,27 +245,44 @@ class Trainer:
         self.sched.step()
         return {"loss": float(loss.detach()), **metrics}
 
+    def _save(self) -> None:
+        if self.dist.is_main:  # every rank holds the same weights; one writes them
+            save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step, self.net_cfg, self.cfg)
+
+    def _time_is_up(self, t_start: float, max_seconds: float | None) -> bool:
+        """Whether to stop for ``max_seconds``; decided by rank 0 for every rank (they must stop together)."""
+        if max_seconds is None:
+            return False
+        flag = torch.tensor([1.0 if time.time() - t_start > max_seconds else 0.0])
+        if self.dist.enabled:
+            torch.distributed.broadcast(flag.to(self.device), src=0)
+        return bool(flag.item() > 0.5)
+
     def run(self, max_steps: int | None = None, max_seconds: float | None = None, progress: bool = True) -> int:
-        """Train until ``cfg.steps`` (or ``max_steps`` more, or ``max_seconds``); returns the step reached."""
+        """Train until ``cfg.steps`` (or ``max_steps`` more, or ``max_seconds``); returns the step reached.
+
+        Rank 0 writes ``config.json``, ``log.csv`` (its own clip's metrics) and the checkpoints."""
         c = self.cfg
         end = c.steps if max_steps is None else min(c.steps, self.step + max_steps)
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.json").write_text(json.dumps({"net": asdict(self.net_cfg), "train": asdict(c)}, indent=2))
+        main = self.dist.is_main
         log_path = self.out / "log.csv"
+        if main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            (self.out / "config.json").write_text(json.dumps({"net": asdict(self.net_cfg), "train": asdict(c),
+                                                              "world_size": self.dist.world}, indent=2))
         new = not log_path.is_file()
         t_start = time.time()
-        with open(log_path, "a", newline="") as fh:
+        with open(log_path if main else os.devnull, "a", newline="") as fh:
             wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
-            if new:
+            if new and main:
                 wr.writeheader()
-            bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress)
+            bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress or not main)
             while self.step < end:
                 t0 = time.time()
                 try:
                     m = self.train_step()
                 except KeyboardInterrupt:
-                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
-                                    self.net_cfg, c)
+                    self._save()
                     log.info("interrupted: checkpoint written at step %d", self.step)
                     raise
                 self.step += 1
@@ -256,11 +292,9 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m['trans_err']:.3f}")
                 if self.step % c.checkpoint_every == 0 or self.step == end:
-                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
-                                    self.net_cfg, c)
-                if max_seconds is not None and time.time() - t_start > max_seconds:
-                    save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step,
-                                    self.net_cfg, c)
+                    self._save()
+                if self._time_is_up(t_start, max_seconds):
+                    self._save()
                     break
             bar.close()
         return self.step
