@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-CURVES = ("loss", "trans_err", "flow_epe", "repro")
+CURVES = ("loss", "trans_err", "flow_epe", "target_epe", "repro")
 SMOOTH_WINDOW = 25
 
 
