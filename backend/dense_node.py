@@ -69,7 +69,7 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
             life.report_progress(handled)
         for t, T in be.flush():
             writer.write(t, T)
-        keyframes = be.keyframe_trajectory() if be.active or be.done else None
+        keyframes = be.keyframe_trajectory() if be.archive else None
         if keyframes is not None:
             write_tum(out / KEYFRAMES_FILE, keyframes)
         if (glob := be.global_trajectory()) is not None:

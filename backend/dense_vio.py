@@ -47,6 +47,12 @@ GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
+def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam.PriorFactorPose3:
+    """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations."""
+    rs, ts = sigmas
+    return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
+
+
 @dataclass
 class DenseVioConfig:
     """Window and priors of the dense VIO.
@@ -123,7 +129,6 @@ class DenseVioBackend:
         self.values = gtsam.Values()
         self.active: dict[int, _Keyframe] = {}  # by keyframe number n
         self.by_frame: dict[int, int] = {}  # frame index -> n (window keyframes)
-        self.done: list[tuple[float, np.ndarray]] = []  # (t, T_wb) of marginalised keyframes
         self._count = 0
         self.packets = 0
         self._written: int | None = None  # keyframe number whose pose went out through handle()
@@ -169,9 +174,7 @@ class DenseVioBackend:
             values.insert(X(n), gtsam.Pose3(T_wb))
             values.insert(V(n), v0)
             values.insert(B(n), make_bias())
-            rs, ts = self.cfg.first_pose_sigma
-            factors[PRIOR_POSE] = gtsam.PriorFactorPose3(X(n), gtsam.Pose3(T_wb), gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([rs] * 3 + [ts] * 3)))
+            factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T_wb), self.cfg.first_pose_sigma)
             factors[PRIOR_VEL] = gtsam.PriorFactorVector(V(n), v0, gtsam.noiseModel.Isotropic.Sigma(
                 3, self.cfg.first_velocity_sigma))
             factors[PRIOR_BIAS] = gtsam.PriorFactorConstantBias(B(n), make_bias(), gtsam.noiseModel.Diagonal.Sigmas(
@@ -219,15 +222,11 @@ class DenseVioBackend:
         if not self.active:
             T0 = np.eye(4) if T_wb is None else np.asarray(T_wb, float)
             values.insert(X(n), gtsam.Pose3(T0))
-            rs, ts = self.cfg.first_pose_sigma
-            factors[PRIOR_POSE] = gtsam.PriorFactorPose3(X(n), gtsam.Pose3(T0), gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([rs] * 3 + [ts] * 3)))
+            factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T0), self.cfg.first_pose_sigma)
             return
         guess = gtsam.Pose3(T_wb) if T_wb is not None else gtsam.Pose3(self._extrapolate(None))
         values.insert(X(n), guess)
-        rs, ts = WEAK_POSE_SIGMA
-        factors[WEAK_PRIOR_HANDLE - n] = gtsam.PriorFactorPose3(X(n), guess, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([rs] * 3 + [ts] * 3)))
+        factors[WEAK_PRIOR_HANDLE - n] = _pose_prior(n, guess, WEAK_POSE_SIGMA)
 
     def _extrapolate(self, t: float | None) -> np.ndarray:
         """T_wb at ``t`` (None: one keyframe interval ahead) by constant velocity from the last two keyframes."""
@@ -245,13 +244,7 @@ class DenseVioBackend:
         """One backend iteration on the frontend's network output; returns the updated window state."""
         ii, jj = np.asarray(packet.ii), np.asarray(packet.jj)
         E = len(ii)
-        h, w = self._grid_shape()
-        if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
-            raise DataError(f"factor packet: targets/weights must be ({E},{h},{w},2), got "
-                            f"{packet.target.shape} / {packet.weight.shape}")
-        for arr in (packet.target, packet.weight):
-            if not np.all(np.isfinite(arr)):
-                raise DataError("factor packet: non-finite targets or weights")
+        h, w = self._check_packet(packet)
         fw = packet.feature_weight
         if fw is not None:
             fw = np.asarray(fw).reshape(E, h, w)
@@ -266,11 +259,12 @@ class DenseVioBackend:
                 continue  # outside the window, or its information already lives in the marginal prior
             edges.setdefault(ni, []).append(e)
         T_wb = {n: self.values.atPose3(X(n)).matrix() for n in self.active}
+        T_cw = self._camera_poses(T_wb)
         feats = {(n, 0): kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
         cams = self._edge_cameras(packet, E)
         factors, remove, dense = {}, [], {}
         for n, es in edges.items():
-            f = self._dense_factor(self.active[n], es, packet, fw, cams, T_wb, feats, self.by_frame)
+            f = self._dense_factor(self.active[n], es, packet, fw, cams, T_wb, T_cw, feats, self.by_frame)
             gf = f.factor()
             if gf is None:
                 remove.append(VIS_HANDLE + n)
@@ -285,6 +279,18 @@ class DenseVioBackend:
                 self.active[n].disp = f.depth_update(self.values, self.active[n].disp)
         return self.state(packet.header.stamp)
 
+    def _check_packet(self, packet: DenseFactorPacketPayload) -> tuple[int, int]:
+        """DataError unless the packet's targets and weights are finite and match the keyframe grid (h, w)."""
+        E = len(packet.ii)
+        h, w = self._grid_shape()
+        if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
+            raise DataError(f"factor packet: targets/weights must be ({E},{h},{w},2), got "
+                            f"{packet.target.shape} / {packet.weight.shape}")
+        for arr in (packet.target, packet.weight):
+            if not np.all(np.isfinite(arr)):
+                raise DataError("factor packet: non-finite targets or weights")
+        return h, w
+
     def _edge_cameras(self, packet: DenseFactorPacketPayload, E: int) -> np.ndarray:
         cams = np.zeros(E, int) if packet.jj_camera is None else np.asarray(packet.jj_camera, int)
         if np.any((cams < 0) | (cams >= len(self.T_bcs))):
@@ -292,12 +298,16 @@ class DenseVioBackend:
                             f"{len(self.T_bcs)} camera(s)")
         return cams
 
+    def _camera_poses(self, T_wb: dict[int, np.ndarray]) -> dict[tuple[int, int], np.ndarray]:
+        """(keyframe, camera) -> (4,4) camera-from-world of every camera of the given body poses."""
+        return {(n, c): np.linalg.inv(T @ T_bc) for n, T in T_wb.items() for c, T_bc in enumerate(self.T_bcs)}
+
     def _dense_factor(self, kf: _Keyframe, es: list[int], packet: DenseFactorPacketPayload, fw, cams: np.ndarray,
-                      T_wb: dict, feats: dict, by_frame: dict) -> DenseVisualFactor:
+                      T_wb: dict, T_cw: dict, feats: dict, by_frame: dict) -> DenseVisualFactor:
         """The dense factor of source ``kf`` (its left image) over the edges ``es`` of ``packet``; nodes are
-        (keyframe, camera) and the two cameras of a stereo keyframe share its body pose."""
+        (keyframe, camera) and the two cameras of a stereo keyframe share its body pose (``T_cw`` from
+        :meth:`_camera_poses` of ``T_wb``)."""
         targets = [(by_frame[int(packet.jj[e])], int(cams[e])) for e in es]
-        T_cw = {(n, c): np.linalg.inv(T_wb[n] @ self.T_bcs[c]) for n in T_wb for c in range(len(self.T_bcs))}
         src = (kf.n, 0)
         use_fm = fw is not None and self.cfg.fm_scale > 0 and src in feats and all(t in feats for t in targets)
         data = EdgeData(packet.target[es].astype(float), packet.weight[es].astype(float),
@@ -342,14 +352,20 @@ class DenseVioBackend:
 
     # --------------------------------------------------------------------------------- global phase
     def all_values(self) -> gtsam.Values:
-        """Current estimates of every keyframe: the global solution if there is one, else the window's
-        estimates with the marginalised keyframes at their last window estimate."""
-        if self.global_values is not None:
-            return gtsam.Values(self.global_values)
+        """Current estimates of every keyframe: the global solution if there is one, else the window's."""
+        return gtsam.Values(self.global_values) if self.global_values is not None else self._window_values()
+
+    def _window_values(self) -> gtsam.Values:
+        """The window's estimates, with the marginalised keyframes at their last window estimate."""
         out = gtsam.Values(self.window.retired)
         for key in self.values.keys():
             copy_state(self.values, out, key)
         return out
+
+    def _trajectory(self, values: gtsam.Values) -> Trajectory:
+        """Every keyframe so far, in order, at its pose in ``values``."""
+        kfs = [self.archive[n] for n in sorted(self.archive)]
+        return Trajectory(np.array([k.t for k in kfs]), np.stack([values.atPose3(X(k.n)).matrix() for k in kfs]))
 
     def global_state(self, stamp: float = 0.0) -> StatePayload:
         """Every keyframe (oldest first) at its current estimate, with inverse depths."""
@@ -359,14 +375,13 @@ class DenseVioBackend:
         """One global (VI-SLAM) iteration: every keyframe's states, the first-keyframe priors, every IMU factor
         and one dense factor per source with edges in ``packet`` (temporal and spatial), solved by LM in batch;
         depths back-substituted. Returns the global state."""
-        h, w = self._grid_shape()
+        self._check_packet(packet)
         ii, jj = np.asarray(packet.ii), np.asarray(packet.jj)
         E = len(ii)
-        if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
-            raise DataError("global factor packet: targets/weights do not match the keyframe grid")
         by_frame = {kf.frame: n for n, kf in self.archive.items()}
         values = self.all_values()
         T_wb = {n: values.atPose3(X(n)).matrix() for n in self.archive}
+        T_cw = self._camera_poses(T_wb)
         cams = self._edge_cameras(packet, E)
         edges: dict[int, list[int]] = {}
         for e, (fi, fj) in enumerate(zip(ii.tolist(), jj.tolist())):
@@ -377,16 +392,14 @@ class DenseVioBackend:
             graph.add(f)
         dense = {}
         for n, es in edges.items():
-            f = self._dense_factor(self.archive[n], es, packet, None, cams, T_wb, {}, by_frame)
+            f = self._dense_factor(self.archive[n], es, packet, None, cams, T_wb, T_cw, {}, by_frame)
             if (gf := f.factor()) is not None:
                 graph.add(gf)
                 dense[n] = f
         if not self.inertial:  # keep every pose determined even if some keyframe has no edge
-            rs, ts = WEAK_POSE_SIGMA
             for n in self.archive:
                 if n != min(self.archive):
-                    graph.add(gtsam.PriorFactorPose3(X(n), values.atPose3(X(n)), gtsam.noiseModel.Diagonal.Sigmas(
-                        np.array([rs] * 3 + [ts] * 3))))
+                    graph.add(_pose_prior(n, values.atPose3(X(n)), WEAK_POSE_SIGMA))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(GLOBAL_LM_ITERATIONS)
         self.global_values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -396,11 +409,7 @@ class DenseVioBackend:
 
     def global_trajectory(self) -> Trajectory | None:
         """Every keyframe at the global solution (None before a global phase)."""
-        if self.global_values is None:
-            return None
-        kfs = [self.archive[n] for n in sorted(self.archive)]
-        return Trajectory(np.array([k.t for k in kfs]), np.stack([self.global_values.atPose3(X(k.n)).matrix()
-                                                                  for k in kfs]))
+        return None if self.global_values is None else self._trajectory(self.global_values)
 
     def imu_needed(self, packet: DenseFactorPacketPayload) -> float:
         """Time up to which IMU samples must be buffered before :meth:`handle` can process ``packet``."""
@@ -472,10 +481,8 @@ class DenseVioBackend:
         return sorted(k.frame for k in self.active.values() if k.frozen)
 
     def keyframe_trajectory(self) -> Trajectory:
-        """Every keyframe so far: marginalised ones at their last estimate, then the window."""
-        rows = self.done + [(k.t, self.values.atPose3(X(k.n)).matrix()) for k in
-                            (self.active[n] for n in sorted(self.active))]
-        return Trajectory(np.array([r[0] for r in rows]), np.stack([r[1] for r in rows]))
+        """Every keyframe so far as the window estimated it: marginalised ones at their last estimate."""
+        return self._trajectory(self._window_values())
 
     # -------------------------------------------------------------------------------------- internals
     def _latest(self) -> _Keyframe:
@@ -509,10 +516,8 @@ class DenseVioBackend:
     def _solve(self, n: int, values: gtsam.Values, factors: dict, remove: list[int]) -> None:
         self.values, consumed = self.window.update(n, values, factors, remove)
         gone = [m for m in self.active if not self.values.exists(X(m))]
-        for m in sorted(gone):
-            kf = self.active.pop(m)
-            del self.by_frame[kf.frame]
-            self.done.append((kf.t, self.window.retired.atPose3(X(m)).matrix()))
+        for m in gone:
+            del self.by_frame[self.active.pop(m).frame]
         for h in consumed:
             src = h - VIS_HANDLE
             if h >= VIS_HANDLE and src in self.active:
