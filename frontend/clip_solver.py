@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from .dba import DbaSettings, dba_step
 from .net.model import ENCODER_STRIDE, DVINet
@@ -26,6 +27,17 @@ def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
     s = ENCODER_STRIDE
     return torch.stack([intr_full[0] / s, intr_full[1] / s, (intr_full[2] + 0.5) / s - 0.5,
                         (intr_full[3] + 0.5) / s - 0.5])
+
+
+def grid_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
+    """(N,H,W) metres (0 / NaN = unknown) -> (N,H/8,W/8) mean inverse depth of the valid pixels per cell; 0 where
+    at most half of a cell's pixels are valid (training's depth supervision and RGB-D input alike)."""
+    inv = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
+    ok = (depth > 0).to(depth.dtype)
+    s = ENCODER_STRIDE
+    num = F.avg_pool2d(inv[:, None], s)[:, 0]
+    den = F.avg_pool2d(ok[:, None], s)[:, 0]
+    return torch.where(den > 0.5, num / den.clamp_min(1e-6), torch.zeros_like(num))
 
 
 def clip_edges(n: int, radius: int = 2) -> tuple[torch.Tensor, torch.Tensor]:

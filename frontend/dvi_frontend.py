@@ -23,7 +23,7 @@ from dvi_common.data.types import PinholeCamera
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
 
 from . import lie_torch as lie
-from .clip_solver import FLOW_CLAMP, grid_intrinsics
+from .clip_solver import FLOW_CLAMP, grid_intrinsics, grid_inverse_depth
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid, projective_transform
 
@@ -267,19 +267,6 @@ class DviFrontend:
         return np.full((self.h, self.w), DISP_INIT)
 
 
-def grid_inverse_depth(depth: np.ndarray, stride: int = ENCODER_STRIDE, min_valid: float = 0.5) -> np.ndarray:
-    """(H,W) metric depth (0 / NaN = unknown) -> (H/stride, W/stride) mean inverse depth of the valid pixels per
-    cell; 0 where fewer than ``min_valid`` of a cell's pixels are valid."""
-    d = np.asarray(depth, np.float64)
-    H, W = d.shape
-    ok = np.isfinite(d) & (d > 0)
-    inv = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
-    h, w = H // stride, W // stride
-    num = inv[:h * stride, :w * stride].reshape(h, stride, w, stride).sum((1, 3))
-    cnt = ok[:h * stride, :w * stride].reshape(h, stride, w, stride).sum((1, 3))
-    return np.where(cnt >= min_valid * stride * stride, num / np.maximum(cnt, 1), 0.0)
-
-
 class DviFrontendSession:
     """Frames in, factor packets out, one backend state back per packet (request / response).
 
@@ -303,7 +290,9 @@ class DviFrontendSession:
         if not self.fe.add_frame(frame, t, image, right_image):
             self.pending.append(float(t))
             return False
-        observed = None if depth is None else grid_inverse_depth(depth)
+        observed = None
+        if depth is not None:  # the same cell averaging as training's depth supervision
+            observed = grid_inverse_depth(torch.as_tensor(np.asarray(depth, np.float64))[None])[0].numpy()
         self.state = self._send(self._control_packet(t, new_keyframe=frame, observed=observed))
         for it in range(self.fe.cfg.iterations):
             packet = self.fe.iterate(self.state, it)

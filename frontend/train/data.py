@@ -10,12 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dvi_common.synth.generator import random_clip
 
 from .. import lie_torch as lie
-from ..clip_solver import DISP_INIT, clip_edges, grid_intrinsics
+from ..clip_solver import DISP_INIT, clip_edges, grid_intrinsics, grid_inverse_depth
 from ..net.model import ENCODER_STRIDE
 from ..projective import projective_transform
 
@@ -57,16 +56,6 @@ class ClipTensors:
         if self.imu is not None:
             moved["imu"] = self.imu.to(device)
         return replace(self, **moved)
-
-
-def grid_inverse_depth(depth: torch.Tensor) -> torch.Tensor:
-    """(N,H,W) metres (0 = unknown) -> (N,H/8,W/8) mean inverse depth of valid pixels per cell."""
-    inv = torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth))
-    ok = (depth > 0).to(depth.dtype)
-    s = ENCODER_STRIDE
-    num = F.avg_pool2d(inv[:, None], s)[:, 0]
-    den = F.avg_pool2d(ok[:, None], s)[:, 0]
-    return torch.where(den > 0.5, num / den.clamp_min(1e-6), torch.zeros_like(num))
 
 
 def make_clip_tensors(images: np.ndarray, T_wc: np.ndarray, K: np.ndarray, depths: np.ndarray | None,
