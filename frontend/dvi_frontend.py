@@ -23,7 +23,8 @@ from dvi_common.data.types import PinholeCamera
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
 
 from . import lie_torch as lie
-from .clip_solver import FLOW_CLAMP, grid_intrinsics, grid_inverse_depth
+from .clip_solver import DISP_INIT, FLOW_CLAMP, grid_intrinsics, grid_inverse_depth
+from .net.corr import CorrPyramid
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid, projective_transform
 
@@ -131,8 +132,6 @@ class DviFrontend:
     def _motion(self, last: _Keyframe, new: _Keyframe) -> float:
         """Mean flow (grid pixels) from ``last`` to ``new`` after a few flow-only network updates from zero
         motion (DROID's motion filter, iterated like RAFT so a partly trained network still converges)."""
-        from .net.corr import CorrPyramid
-
         cfg = self.model.cfg
         corr_fn = CorrPyramid(last.fmap[None], new.fmap[None], cfg.corr_levels, cfg.corr_radius)
         coords0 = coords_grid(self.h, self.w, last.fmap.dtype)[None]
@@ -191,8 +190,6 @@ class DviFrontend:
             G = torch.cat([G, lie.inv(T_wc1)])
             disps = torch.cat([disps, torch.ones_like(disps)])
         coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
-        from .net.corr import CorrPyramid
-
         cfg = self.model.cfg
         f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
         f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
@@ -262,8 +259,6 @@ class DviFrontend:
 
     def initial_depth(self) -> np.ndarray:
         """(h,w) starting inverse depth of a new keyframe (the clip solver's constant, as in training)."""
-        from .clip_solver import DISP_INIT
-
         return np.full((self.h, self.w), DISP_INIT)
 
 
