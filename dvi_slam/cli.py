@@ -217,17 +217,14 @@ def _run_dvi(args: argparse.Namespace) -> int:
     """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU)."""
     from dvi_common.data.open import open_sequence
 
-    from .dvi_run import load_network, run_dvi_sequential
+    from .dvi_run import check_sensors, load_network, run_dvi_sequential
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
                                      train_cfg.get("height", DVI_RESOLUTION[1]))
     seq = open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=resolution)
-    if args.sensors.startswith("stereo") and len(seq.cameras) < 2:
-        raise DataError(f"--sensors {args.sensors} needs two cameras", args.dataset)
-    if args.sensors.endswith("imu") and (seq.imu is None or seq.imu_noise is None):
-        raise DataError(f"--sensors {args.sensors} needs IMU data and its noise parameters", args.dataset)
+    check_sensors(seq, args.sensors, args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)

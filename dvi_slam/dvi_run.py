@@ -43,6 +43,20 @@ def load_network(weights: str | None, onnx_dir: str | None = None):
     return model, ck.get("train_config", {})
 
 
+def check_sensors(seq, sensors: str, source) -> None:
+    """DataError (naming ``source``) unless ``seq`` has what ``sensors`` needs: two cameras for stereo, IMU data
+    and its noise parameters for the ``-imu`` setups."""
+    if sensors.startswith("stereo") and len(seq.cameras) < 2:
+        raise DataError(f"--sensors {sensors} needs two cameras", source)
+    if sensors.endswith("imu") and (seq.imu is None or seq.imu_noise is None):
+        raise DataError(f"--sensors {sensors} needs IMU data and its noise parameters", source)
+
+
+def imu_rate_hz(seq) -> float:
+    """Nominal IMU rate of a sequence (from the median sample interval)."""
+    return 1.0 / float(np.median(np.diff(seq.imu.t)))
+
+
 def backend_config(window: int = 8):
     """The dense VIO settings of a run (sequential and processes alike)."""
     from backend.dense_vio import DenseVioConfig
@@ -66,17 +80,14 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     from frontend.dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
 
     inertial, rgbd, stereo = sensors.endswith("imu"), sensors.startswith("rgbd"), sensors.startswith("stereo")
-    if stereo and len(seq.cameras) < 2:
-        raise DataError(f"--sensors {sensors} needs two cameras (open the sequence with stereo)", seq.name)
+    check_sensors(seq, sensors, seq.name)
     right = seq.cameras[1] if stereo else None
-    if inertial and (seq.imu is None or seq.imu_noise is None):
-        raise DataError("the DVI system needs IMU data and its noise parameters for --sensors " + sensors, seq.name)
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir)
     cam = seq.camera
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
                      right_camera=right)
-    rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
+    rate = imu_rate_hz(seq) if inertial else None
     be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window), right_camera=right,
                          solver=solver)
     t0 = time.time()

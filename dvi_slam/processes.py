@@ -181,15 +181,13 @@ def main_backend(argv=None) -> int:
         if not args.out:
             raise DataError("dvi-backend needs --out for the trajectory")
         if args.system == "dvi":
-            import numpy as np
-
             from backend.dense_node import run_dvi_backend
 
-            from .dvi_run import backend_config
+            from .dvi_run import backend_config, imu_rate_hz
 
             _check_sensors(args, DVI_SENSORS)
             noise = seq.imu_noise if inertial else None
-            rate = 1.0 / float(np.median(np.diff(seq.imu.t))) if inertial else None
+            rate = imu_rate_hz(seq) if inertial else None
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_backend(transport, seq.camera, noise, rate, args.out, backend_config(args.window),
                                    idle_timeout_s=args.idle_timeout, right_camera=right, solver=args.solver)
