@@ -209,13 +209,15 @@ class Trainer:
         """World seed of this rank's clip at the current step."""
         return self.cfg.base_seed + self.step * self.dist.world + self.dist.rank
 
+    def n_fixed(self) -> int:
+        """Poses held at ground truth: two in the visual stages, one in stage 3 (the IMU gives scale)."""
+        return 1 if self.cfg.stage == 3 else self.cfg.n_fixed
+
     def _clip_loss(self, model, clip):
         c = self.cfg
-        vi = c.stage == 3
-        n_fixed = 1 if vi else c.n_fixed
-        res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, n_fixed,
+        res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
-                       imu_mode="learned" if vi else "off", vel0=clip.vel0)
+                       imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
@@ -224,11 +226,11 @@ class Trainer:
     def train_step(self) -> dict:
         c = self.cfg
         vi = c.stage == 3
-        n_fixed = 1 if vi else c.n_fixed
         if self.sampler is not None:
-            clip = self.sampler.clip(self.clip_seed(), n_fixed, with_imu=vi)
+            clip = self.sampler.clip(self.clip_seed(), self.n_fixed(), with_imu=vi)
         else:
-            clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, n_fixed, with_imu=vi)
+            clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
+                                  with_imu=vi)
         clip = clip.to(self.device)
         self.model.train()
         loss, metrics = self.forward(clip)
