@@ -9,15 +9,7 @@ from frontend import lie_torch as lie
 from frontend.dba import DbaSettings, dba_step, linearise, reprojection_cost
 from frontend.projective import projective_transform
 
-
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """These checks need float64; restore the default so other test modules are unaffected."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # these checks need float64 (tests/conftest.py)
 
 
 def _problem(seed=0, n=4, h=6, w=8, noise=0.0):

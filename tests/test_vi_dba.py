@@ -14,15 +14,7 @@ from frontend.dba import DbaSettings, ImuTerms, _imu_linearisation, vi_dba_step
 from frontend.imu_torch import preintegrate
 from frontend.projective import projective_transform
 
-
-
-@pytest.fixture(autouse=True)
-def _float64():
-    """These checks need float64; restore the default so other test modules are unaffected."""
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(torch.float64)
-    yield
-    torch.set_default_dtype(old)
+pytestmark = pytest.mark.usefixtures("float64")  # these checks need float64 (tests/conftest.py)
 FRAME_GAP = 0.25  # s between clip frames
 
 
