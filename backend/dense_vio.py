@@ -109,7 +109,6 @@ class DenseVioBackend:
                  config: DenseVioConfig | None = None, right_camera: PinholeCamera | None = None,
                  solver: str = "lm"):
         self.cfg = config or DenseVioConfig()
-        self.camera = camera
         self.T_bc = camera.T_bc
         self.intr = grid_intrinsics(camera.K)
         self.T_bcs = [camera.T_bc]  # per camera of the rig: 0 left (owns depth), 1 right (stereo)
@@ -125,7 +124,6 @@ class DenseVioBackend:
             raise ValueError(f"solver must be one of {SOLVERS}")
         opts = SolverOptions(window=self.cfg.window, lm_iterations=self.cfg.lm_iterations)
         self.window = LmWindow(opts) if solver == "lm" else Isam2Window(opts)
-        self.solver = solver
         self.values = gtsam.Values()
         self.active: dict[int, _Keyframe] = {}  # by keyframe number n
         self.by_frame: dict[int, int] = {}  # frame index -> n (window keyframes)

@@ -98,7 +98,6 @@ class DviFrontend:
         self.hidden: dict[tuple[int, int], torch.Tensor] = {}  # (frame i, frame j) -> (hidden,h,w)
         self.archive: dict[int, _Keyframe] = {}  # every keyframe (for the global phase; no appearance kept)
         self.global_hidden: dict[tuple[int, int], torch.Tensor] = {}
-        self.frames_seen = 0
 
     # ------------------------------------------------------------------------------------ keyframes
     @torch.no_grad()
@@ -110,7 +109,6 @@ class DviFrontend:
             if im is None or im.shape != (self.camera.height, self.camera.width):
                 raise ValueError(f"frame {frame}: image {None if im is None else im.shape} does not match the "
                                  f"camera {self.camera.height}x{self.camera.width}")
-        self.frames_seen += 1
         x = torch.from_numpy(np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images]))[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
