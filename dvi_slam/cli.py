@@ -122,7 +122,12 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
     res["dataset"] = args.dataset
-    print(json.dumps(res) if args.json else "\n".join(f"{k:>22}: {v}" for k, v in res.items()))
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print("\n".join(f"{k:>22}: {v}" for k, v in res.items() if k != "per_clip"))
+        for k, row in enumerate(res["per_clip"]):
+            print(f"{'clip ' + str(k):>22}: " + ", ".join(f"{a} {b:.3f}" for a, b in row.items()))
     return 0
 
 
@@ -374,8 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="folder for maps.png, curve.png, summary.json")
     v.set_defaults(func=cmd_confidence)
 
-    t = sub.add_parser("train", help="train the DVI network (stage 1, 2 or 3), resumable")
-    t.add_argument("--stage", type=int, choices=[1, 2, 3], required=True)
+    t = sub.add_parser("train", help="train the DVI network (stage 0 warm-up, 1, 2 or 3), resumable")
+    t.add_argument("--stage", type=int, choices=[0, 1, 2, 3], required=True,
+                   help="0: optional flow warm-up without the solver; 1-3: the paper's stages")
     t.add_argument("--config", default=None, help="YAML with net: and train: sections (configs/train_cpu.yaml)")
     t.add_argument("--out", required=True, help="run folder: last.pt, log.csv, loss.png (resumes if present)")
     t.add_argument("--steps", type=int, default=None, help="total steps of this stage")

@@ -106,7 +106,8 @@ def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> li
 
 
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
-    """Mean pose / flow errors before and after ``s.iters`` iterations; flow EPE in full-res pixels."""
+    """Mean (and median) pose / flow errors before and after ``s.iters`` iterations, and each clip's under
+    ``per_clip``; flow EPE in full-res pixels (means are sensitive to a single diverging clip)."""
     from .device import resolve_device
 
     dev = resolve_device(device)
@@ -127,7 +128,12 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
                 fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
     out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "imu_mode": s.imu_mode,
            "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
-           "pose_err_final_median": float(np.median(pe1))}
+           "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1))}
+    per_clip = [{"pose_err_init": a, "pose_err_final": b} for a, b in zip(pe0, pe1)]
     if fe0:
-        out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1))})
+        out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1)),
+                    "flow_epe_init_median": float(np.median(fe0)), "flow_epe_final_median": float(np.median(fe1))})
+        for row, a, b in zip(per_clip, fe0, fe1):
+            row.update(flow_epe_init=a, flow_epe_final=b)
+    out["per_clip"] = per_clip
     return out

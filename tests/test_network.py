@@ -136,6 +136,7 @@ def test_eval_clips_reports_errors_for_each_mode():
         out = evaluate_clips(m, synthetic_clips(s), s)
         assert out["clips"] == 1 and out["pose_err_init"] > 0 and np.isfinite(out["pose_err_final"])
         assert out["flow_epe_init"] > 0 and np.isfinite(out["flow_epe_final"])
+        assert len(out["per_clip"]) == 1 and out["per_clip"][0]["pose_err_final"] == out["pose_err_final"]
 
 
 def test_device_selection_and_clip_placement():
@@ -168,3 +169,35 @@ def test_static_context_terms_give_the_same_update():
     fast = upd(net, inp, corr, flow, upd.static_terms(inp))
     for a, b in zip(full, fast):
         assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_flow_warmup_learns_to_refine_and_trains_only_flow_modules(tmp_path):
+    from frontend.train.flow_pretrain import FlowPretrainSettings, flow_refine_loss, start_coords
+
+    clip = synthetic_clip(321, 96, 64, n_frames=3, edge_radius=1)
+    a, b = start_coords(clip, torch.Generator().manual_seed(5)), start_coords(clip, torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)  # the perturbation is a function of the seed (exact resume)
+    torch.manual_seed(0)
+    m = DVINet(TINY)
+    opt = torch.optim.Adam(m.parameters(), 3e-3)
+    s = FlowPretrainSettings(iters=3, train_init_share=0.0)
+    errs = []
+    for _ in range(25):
+        loss, met = flow_refine_loss(m, clip, torch.Generator().manual_seed(1), s)  # same start each time
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        errs.append(met["target_epe"])
+    assert met["start_epe"] > 0.1
+    assert np.mean(errs[-3:]) < 0.6 * np.mean(errs[:3]), errs
+    assert np.mean(errs[-3:]) < met["start_epe"]  # the refined targets beat the starting correspondences
+
+    cfg = TrainConfig(stage=0, steps=2, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2)
+    tr = Trainer(tmp_path / "s0", cfg, TINY)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    tr.run(progress=False)
+    changed = {k for k, v in tr.model.state_dict().items() if not torch.equal(v, before[k])}
+    assert any(k.startswith("fnet") for k in changed) and any(k.startswith("update.gru") for k in changed)
+    assert not any(k.startswith(("update.w_r", "update.w_f", "update.w_u", "unet")) for k in changed), changed
+    rows = (tmp_path / "s0" / "log.csv").read_text().splitlines()
+    assert len(rows) == 3 and "start_epe" in rows[0]

@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-CURVES = ("loss", "trans_err", "flow_epe", "target_epe", "repro")
+CURVES = ("loss", "trans_err", "flow_epe", "target_epe", "start_epe", "repro")
 SMOOTH_WINDOW = 25
 
 
@@ -27,9 +27,12 @@ def plot_training_log(log_csv: str | Path, out_png: str | Path) -> Path:
     FigureCanvasAgg(fig)
     if rows:
         steps = np.array([float(r["step"]) for r in rows])
-        for k, name in enumerate(CURVES):
-            ax = fig.add_subplot(1, len(CURVES), k + 1)
-            y = np.array([float(r[name]) if r.get(name) not in (None, "", "nan") else np.nan for r in rows])
+        series = {name: np.array([float(r[name]) if r.get(name) not in (None, "", "nan") else np.nan
+                                  for r in rows]) for name in CURVES}
+        shown = [n for n in CURVES if np.isfinite(series[n]).any()]  # a stage logs only some of them
+        for k, name in enumerate(shown):
+            ax = fig.add_subplot(1, len(shown), k + 1)
+            y = series[name]
             ax.plot(steps, y, alpha=0.3, lw=0.8)
             ok = np.isfinite(y)
             ys = _smooth(y[ok], SMOOTH_WINDOW)

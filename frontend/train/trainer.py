@@ -1,5 +1,7 @@
 """Three-stage training with exact resume (model, optimiser, scheduler, data position, RNG).
 
+Stage 0 (optional warm-up, see :mod:`.flow_pretrain`): encoders, GRU and flow head refine their own targets
+without the solver, supervised by ground-truth correspondences.
 Stage 1: encoders, GRU, flow and w^r heads (feature-metric factor off).
 Stage 2: stage 1 frozen; appearance U-Net and w^f (first without L_metric, then with it: ``metric_after``).
 Stage 3: w^u only, on visual-inertial clips (first pose fixed to ground truth, velocities initialised from
@@ -25,11 +27,13 @@ from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
 from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
+from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 
 log = logging.getLogger(__name__)
 
 STAGE_TRAINABLE = {
+    0: ("fnet", "cnet", "update.corr_enc", "update.flow_enc", "update.gru", "update.delta"),
     1: ("fnet", "cnet", "update.corr_enc", "update.flow_enc", "update.gru", "update.delta", "update.w_r"),
     2: ("unet", "update.w_f"),
     3: ("update.w_u",),
@@ -123,7 +127,7 @@ class Trainer:
     """Runs one stage. Writes ``out/last.pt``, ``out/log.csv`` and ``out/loss.png``."""
 
     LOG_FIELDS = ("step", "loss", "pose", "flow_epe", "repro", "metric", "trans_err", "rot_err", "target_epe",
-                  "seconds")
+                  "start_epe", "seconds")
 
     def __init__(self, out: str | Path, train_cfg: TrainConfig, net_cfg: NetConfig):
         self.out = Path(out)
@@ -215,6 +219,9 @@ class Trainer:
 
     def _clip_loss(self, model, clip):
         c = self.cfg
+        if c.stage == 0:
+            gen = torch.Generator().manual_seed(self.clip_seed())  # the perturbation is part of the data
+            return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters))
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
                        imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0)
@@ -292,7 +299,8 @@ class Trainer:
                              **{k: round(v, 5) for k, v in m.items()}})
                 fh.flush()
                 bar.update(1)
-                bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m['trans_err']:.3f}")
+                bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m.get('trans_err', float('nan')):.3f}",
+                                epe=f"{m['target_epe']:.3f}")
                 if self.step % c.checkpoint_every == 0 or self.step == end:
                     self._save()
                 if self._time_is_up(t_start, max_seconds):
