@@ -1,9 +1,10 @@
 """Stage 0 (optional warm-up, not in the paper): the update operator refines its own targets, RAFT style.
 
 Why: in the DBA loop the correspondences fed back to the GRU are those induced by the solver's poses and
-depths, so at CPU budgets (a few thousand clips) the operator learns to trust them: held at a ground-truth
-correspondence shifted by 1 grid px, a stage-1 operator moved its targets only ~40 % of the way back, and
-the DBA then settled on the wrong poses. Here the starting correspondences are induced by perturbed
+depths, so at CPU budgets (a few thousand clips) the operator learns to trust them: from ground-truth
+correspondences shifted by 1 grid px, the first revision of a stage-1 operator moved its targets only about
+a third of the way back (``launch_scripts/bench_flow_contraction.py``), and the DBA then settled on the
+wrong poses. Here the starting correspondences are induced by perturbed
 ground-truth poses and depths (and, for a share of the edges' clips, by the training initialisation), each
 iteration starts from the previous targets (no solver), and every iteration's targets are supervised against
 the ground truth. Stage 1 then trains the whole loop through the DBA mirror from these weights.
