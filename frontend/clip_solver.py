@@ -6,7 +6,8 @@ last fixed pose and inverse depths at a constant, as in training (DROID style).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import contextlib
+from dataclasses import dataclass, fields
 
 import torch
 import torch.nn.functional as F
@@ -20,6 +21,60 @@ DISP_INIT = 0.4
 FLOW_CLAMP = 64.0  # grid pixels; flow fed to the GRU is clamped like DROID
 FM_MODES = ("off", "fixed", "schedule", "learned")
 IMU_MODES = ("off", "fixed", "learned")
+
+
+NET_DTYPES = {"off": None, "bf16": torch.bfloat16}
+"""Training option ``autocast``: the precision of the network's own layers (the correlation volume, the DBA
+mirror and the losses always stay in the input's precision). ``auto`` (see :func:`resolve_net_dtype`) picks
+bf16 where the hardware runs it natively."""
+
+
+def resolve_net_dtype(mode: str, device: torch.device) -> torch.dtype | None:
+    """``off`` | ``bf16`` | ``auto`` (bf16 on a CUDA device or a CPU with native bf16 kernels, else off)."""
+    if mode == "auto":
+        if device.type == "cuda":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
+        return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else None
+    if mode not in NET_DTYPES:
+        raise ValueError(f"autocast must be auto or one of {sorted(NET_DTYPES)}, not {mode!r}")
+    return NET_DTYPES[mode]
+
+
+def net_precision(device: torch.device, dtype: torch.dtype | None):
+    """Autocast context for the network's layers (``dtype`` None: full precision, a no-op)."""
+    return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
+
+
+def _as(dtype: torch.dtype, x):
+    """Tensors (or tuples of them, or an :class:`Encoded`) cast to ``dtype``; other values unchanged."""
+    if torch.is_tensor(x):
+        return x.to(dtype)
+    if isinstance(x, tuple):
+        return tuple(_as(dtype, v) for v in x)
+    if hasattr(x, "__dataclass_fields__"):
+        return type(x)(**{f.name: _as(dtype, getattr(x, f.name)) for f in fields(x)})
+    return x
+
+
+def encode_at(model, images: torch.Tensor, appearance: bool, net_dtype: torch.dtype | None):
+    """``model.encode`` under :func:`net_precision`, outputs in the images' dtype."""
+    with net_precision(images.device, net_dtype):
+        enc = model.encode(images, appearance=appearance)
+    return _as(images.dtype, enc) if net_dtype is not None else enc
+
+
+def update_at(model, net_dtype: torch.dtype | None, dtype: torch.dtype, *args):
+    """``model.update(*args)`` under :func:`net_precision`, outputs in ``dtype``."""
+    with net_precision(args[0].device, net_dtype):
+        out = model.update(*args)
+    return _as(dtype, out) if net_dtype is not None else out
+
+
+def static_at(model, inp: torch.Tensor, net_dtype: torch.dtype | None):
+    """``model.update.static_terms(inp)`` under :func:`net_precision`, in ``inp``'s dtype."""
+    with net_precision(inp.device, net_dtype):
+        out = model.update.static_terms(inp)
+    return _as(inp.dtype, out) if net_dtype is not None else out
 
 
 def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
@@ -80,7 +135,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
              disps0: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_fixed: int, iters: int,
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
              settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
-             vel0: torch.Tensor | None = None) -> "ClipResult":
+             vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -90,6 +145,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         fm_mode: feature-metric factor: off | fixed (w^f = 1) | schedule (w^f = 1, ramped) | learned.
         imu: :class:`frontend.dba.ImuTerms` between consecutive frames; imu_mode: off | fixed (w^u = 1) |
             learned (w^u of the edge k -> k+1); vel0: (N,3) initial velocities (clip frame).
+        net_dtype: None (full precision) or a lower precision for the network's layers (``NET_DTYPES``).
     """
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
@@ -104,13 +160,13 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         pair_edge = [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(G0.shape[0] - 1)]
     settings = settings or DbaSettings()
     intr = grid_intrinsics(intr_full)
-    enc = model.encode(images, appearance=fm_mode != "off")
+    enc = encode_at(model, images, fm_mode != "off", net_dtype)
     corr_fn = model.correlation(enc, ii, jj)
     E = len(ii)
     h, w = disps0.shape[-2:]
     coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
     net, inp = enc.net0[ii], enc.inp[ii]
-    static = model.update.static_terms(inp)  # the context's share of the GRU, computed once per clip
+    static = static_at(model, inp, net_dtype)  # the context's share of the GRU, computed once per clip
     G, disps = G0, disps0
     out = []
     for it in range(iters):
@@ -118,7 +174,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net, delta, w_r, w_f, w_u = model.update(net, inp, corr, flow, static)
+        net, delta, w_r, w_f, w_u = update_at(model, net_dtype, images.dtype, net, inp, corr, flow, static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         weight = w_r.permute(0, 2, 3, 1)
         scale = fm_scale_for(fm_mode, it, iters, fm_base)

@@ -1,7 +1,7 @@
 """Benchmark: seconds per training step of the default (CPU) model, forward + backward + optimiser.
 
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
-       [--threads 2] [--stage 1] [--out logs/bench_train_step.json]
+       [--threads 2] [--stage 1] [--autocast off|bf16] [--out logs/bench_train_step.json]
 The first two steps (allocation warm-up) are excluded from the median.
 """
 
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from frontend.clip_solver import clip_edges
 from frontend.net.config import net_config_from
 from frontend.train.trainer import Trainer, load_config_file, train_config_from
 
@@ -29,11 +30,13 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--stage", type=int, default=1)
+    ap.add_argument("--autocast", default=None, help="override the config's autocast (off | bf16)")
     ap.add_argument("--out", default="logs/bench_train_step.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     net_d, train_d = load_config_file(args.config)
-    cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456)
+    cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
+                             autocast=args.autocast)
     times = []
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(tmp, cfg, net_config_from(net_d))
@@ -45,7 +48,7 @@ def main() -> None:
     steady = times[WARMUP_STEPS:]
     res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "threads": args.threads,
            "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
-           "edges": 2 * (cfg.frames - 1) if cfg.edge_radius == 1 else None,
+           "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
            "max_s": round(max(steady), 3), "steps": len(steady), "date": time.strftime("%Y-%m-%d")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -201,3 +201,22 @@ def test_flow_warmup_learns_to_refine_and_trains_only_flow_modules(tmp_path):
     assert not any(k.startswith(("update.w_r", "update.w_f", "update.w_u", "unet")) for k in changed), changed
     rows = (tmp_path / "s0" / "log.csv").read_text().splitlines()
     assert len(rows) == 3 and "start_epe" in rows[0]
+
+
+def test_bf16_network_layers_stay_close_to_full_precision():
+    from frontend.train.trainer import train_config_from
+
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    clip = synthetic_clip(11, 96, 64, n_frames=3, edge_radius=1)
+    args = (m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 3)
+    with torch.no_grad():
+        full = run_clip(*args)
+        low = run_clip(*args, net_dtype=torch.bfloat16)
+    for a, b in zip(full.states, low.states):
+        assert b.target.dtype == torch.float32 and b.G.dtype == torch.float32
+        assert (a.target - b.target).abs().max() < 0.05  # grid px
+        assert (a.w_r - b.w_r).abs().max() < 0.02
+    assert not torch.equal(full.states[-1].target, low.states[-1].target)  # the layers really ran in bf16
+    with pytest.raises(ValueError, match="autocast must be"):
+        train_config_from({"autocast": "fp8"})

@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..clip_solver import run_clip
+from ..clip_solver import resolve_net_dtype, run_clip
 from ..device import resolve_device
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
@@ -62,6 +62,7 @@ class TrainConfig:
     fm_base: float = 1.0
     init_from: str = ""  # checkpoint of the previous stage
     device: str = "auto"  # auto | cpu | cuda[:k]
+    autocast: str = "off"  # off | bf16 | auto: the network's layers in bfloat16 (frontend.clip_solver.NET_DTYPES)
     data: str = "synthetic"  # or a dataset folder with poses and depth (TartanAir, TUM RGB-D, ...), or a folder of them
     losses: LossWeights = field(default_factory=LossWeights)
 
@@ -87,7 +88,9 @@ def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfi
     unknown = set(data) - known
     if unknown:
         raise ValueError(f"unknown training option(s) {sorted(unknown)}; known: {sorted(known)}")
-    return TrainConfig(**data)
+    cfg = TrainConfig(**data)
+    resolve_net_dtype(cfg.autocast, torch.device("cpu"))  # validates the name
+    return cfg
 
 
 def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
@@ -151,6 +154,7 @@ class Trainer:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
         self.net_cfg = net_cfg
         self.device = resolve_device(train_cfg.device)
+        self.net_dtype = resolve_net_dtype(train_cfg.autocast, self.device)
         self.sampler = None
         if train_cfg.data != "synthetic":
             from .dataset_source import DatasetClipSampler
@@ -221,10 +225,12 @@ class Trainer:
         c = self.cfg
         if c.stage == 0:
             gen = torch.Generator().manual_seed(self.clip_seed())  # the perturbation is part of the data
-            return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters))
+            return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters,
+                                                                           net_dtype=self.net_dtype))
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
-                       imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0)
+                       imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0,
+                       net_dtype=self.net_dtype)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
