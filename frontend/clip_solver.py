@@ -7,7 +7,7 @@ last fixed pose and inverse depths at a constant, as in training (DROID style).
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, is_dataclass
 
 import torch
 import torch.nn.functional as F
@@ -51,7 +51,7 @@ def _as(dtype: torch.dtype, x):
         return x.to(dtype)
     if isinstance(x, tuple):
         return tuple(_as(dtype, v) for v in x)
-    if hasattr(x, "__dataclass_fields__"):
+    if is_dataclass(x):
         return type(x)(**{f.name: _as(dtype, getattr(x, f.name)) for f in fields(x)})
     return x
 

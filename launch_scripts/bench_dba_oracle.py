@@ -1,0 +1,67 @@
+"""What the DBA mirror makes of ground-truth correspondences plus i.i.d. noise (no network).
+
+On held-out synthetic clips (the `eval-clips` protocol: first two poses fixed, the rest initialised at the
+second, constant inverse depth), the targets are the ground-truth correspondences plus Gaussian noise of
+std sigma (grid px, per axis), weighted uniformly; the pose error after the solver is written to JSON. It
+bounds what a network whose flow errors are that large, but uncorrelated, could reach.
+
+    python launch_scripts/bench_dba_oracle.py --clips 12 --sigmas 0.05,0.1,0.2,0.3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from frontend.clip_solver import grid_intrinsics
+from frontend.dba import DbaSettings, dba_step
+from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
+from frontend.train.losses import free_pose_translation_error
+
+SOLVER_STEPS = 30  # as many DBA steps as 15 iterations of 2 in the clip loop
+NOISE_SEED = 0
+
+
+def oracle(clips, sigma: float, gen: torch.Generator) -> tuple[list[float], list[float]]:
+    """(initial, final) free-pose errors (m) per clip for targets = ground truth + N(0, sigma^2)."""
+    init, final = [], []
+    for c in clips:
+        intr = grid_intrinsics(c.intr)
+        target = c.coords_gt + sigma * torch.randn(c.coords_gt.shape, generator=gen)
+        weight = c.valid_gt[..., None].expand(-1, -1, -1, 2).contiguous()
+        G, d = c.G0, c.disps0
+        for _ in range(SOLVER_STEPS):
+            G, d = dba_step(G, d, intr, c.ii, c.jj, 2, target, weight, None, None, DbaSettings())
+        init.append(float(free_pose_translation_error(c.G0, c.G_gt, 2)))
+        final.append(float(free_pose_translation_error(G, c.G_gt, 2)))
+    return init, final
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--clips", type=int, default=12)
+    ap.add_argument("--sigmas", default="0.05,0.1,0.2,0.3", help="comma-separated noise std (grid px)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="logs/dba_oracle.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    clips = synthetic_clips(ClipEvalSettings(clips=args.clips))
+    gen = torch.Generator().manual_seed(NOISE_SEED)
+    rows = []
+    for sigma in (float(x) for x in args.sigmas.split(",")):
+        init, final = oracle(clips, sigma, gen)
+        rows.append({"sigma_grid_px": sigma, "pose_err_init": float(np.mean(init)),
+                     "pose_err_final": float(np.mean(final)), "pose_err_final_median": float(np.median(final)),
+                     "reduction": float(np.mean(init) / np.mean(final))})
+        print(f"sigma {sigma}: {rows[-1]['pose_err_init']:.3f} -> {rows[-1]['pose_err_final']:.3f} m "
+              f"({rows[-1]['reduction']:.1f}x)", flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"clips": args.clips, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
