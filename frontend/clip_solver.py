@@ -34,7 +34,8 @@ def resolve_net_dtype(mode: str, device: torch.device) -> torch.dtype | None:
     if mode == "auto":
         if device.type == "cuda":
             return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-        return torch.bfloat16 if torch.ops.mkldnn._is_mkldnn_bf16_supported() else None
+        probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)  # private: absent in some builds
+        return torch.bfloat16 if probe is not None and probe() else None
     if mode not in NET_DTYPES:
         raise ValueError(f"autocast must be auto or one of {sorted(NET_DTYPES)}, not {mode!r}")
     return NET_DTYPES[mode]
