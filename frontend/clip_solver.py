@@ -57,25 +57,12 @@ def _as(dtype: torch.dtype, x):
     return x
 
 
-def encode_at(model, images: torch.Tensor, appearance: bool, net_dtype: torch.dtype | None):
-    """``model.encode`` under :func:`net_precision`, outputs in the images' dtype."""
-    with net_precision(images.device, net_dtype):
-        enc = model.encode(images, appearance=appearance)
-    return _as(images.dtype, enc) if net_dtype is not None else enc
-
-
-def update_at(model, net_dtype: torch.dtype | None, dtype: torch.dtype, *args):
-    """``model.update(*args)`` under :func:`net_precision`, outputs in ``dtype``."""
+def in_precision(net_dtype: torch.dtype | None, out_dtype: torch.dtype, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` (a network call) under :func:`net_precision`, its outputs cast to ``out_dtype``."""
+    if net_dtype is None:
+        return fn(*args, **kwargs)
     with net_precision(args[0].device, net_dtype):
-        out = model.update(*args)
-    return _as(dtype, out) if net_dtype is not None else out
-
-
-def static_at(model, inp: torch.Tensor, net_dtype: torch.dtype | None):
-    """``model.update.static_terms(inp)`` under :func:`net_precision`, in ``inp``'s dtype."""
-    with net_precision(inp.device, net_dtype):
-        out = model.update.static_terms(inp)
-    return _as(inp.dtype, out) if net_dtype is not None else out
+        return _as(out_dtype, fn(*args, **kwargs))
 
 
 def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
@@ -161,13 +148,13 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         pair_edge = [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(G0.shape[0] - 1)]
     settings = settings or DbaSettings()
     intr = grid_intrinsics(intr_full)
-    enc = encode_at(model, images, fm_mode != "off", net_dtype)
+    enc = in_precision(net_dtype, images.dtype, model.encode, images, appearance=fm_mode != "off")
     corr_fn = model.correlation(enc, ii, jj)
     E = len(ii)
     h, w = disps0.shape[-2:]
     coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
     net, inp = enc.net0[ii], enc.inp[ii]
-    static = static_at(model, inp, net_dtype)  # the context's share of the GRU, computed once per clip
+    static = in_precision(net_dtype, inp.dtype, model.update.static_terms, inp)  # once per clip
     G, disps = G0, disps0
     out = []
     for it in range(iters):
@@ -175,7 +162,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net, delta, w_r, w_f, w_u = update_at(model, net_dtype, images.dtype, net, inp, corr, flow, static)
+        net, delta, w_r, w_f, w_u = in_precision(net_dtype, images.dtype, model.update, net, inp, corr, flow, static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         weight = w_r.permute(0, 2, 3, 1)
         scale = fm_scale_for(fm_mode, it, iters, fm_base)

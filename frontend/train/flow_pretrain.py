@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import lie_torch as lie
-from ..clip_solver import DISP_INIT, FLOW_CLAMP, encode_at, grid_intrinsics, static_at, update_at
+from ..clip_solver import DISP_INIT, FLOW_CLAMP, grid_intrinsics, in_precision
 from ..net.model import DVINet
 from ..projective import coords_grid, projective_transform
 from .data import ClipTensors
@@ -68,7 +68,7 @@ def flow_refine_loss(model: DVINet, clip: ClipTensors, gen: torch.Generator,
     s = s or FlowPretrainSettings()
     if clip.coords_gt is None:
         raise ValueError("flow pre-training needs ground-truth depth (correspondences)")
-    enc = encode_at(model, clip.images, False, s.net_dtype)
+    enc = in_precision(s.net_dtype, clip.images.dtype, model.encode, clip.images, appearance=False)
     corr_fn = model.correlation(enc, clip.ii, clip.jj)
     E, h, w = clip.coords_gt.shape[:3]
     coords0 = coords_grid(h, w, clip.images.dtype, clip.images.device).expand(E, h, w, 2)
@@ -76,13 +76,13 @@ def flow_refine_loss(model: DVINet, clip: ClipTensors, gen: torch.Generator,
     v = clip.valid_gt
     start = flow_epe(coords1, clip.coords_gt, v)
     net, inp = enc.net0[clip.ii], enc.inp[clip.ii]
-    static = static_at(model, inp, s.net_dtype)
+    static = in_precision(s.net_dtype, inp.dtype, model.update.static_terms, inp)
     total = clip.coords_gt.new_zeros(())
     for it in range(s.iters):
         coords1 = coords1.detach()
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net, delta, _, _, _ = update_at(model, s.net_dtype, clip.images.dtype, net, inp, corr_fn(coords1), flow,
-                                        static)
+        net, delta, _, _, _ = in_precision(s.net_dtype, clip.images.dtype, model.update, net, inp, corr_fn(coords1),
+                                           flow, static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         err = flow_epe(target, clip.coords_gt, v)
         total = total + ITER_DECAY ** (s.iters - 1 - it) * err
