@@ -103,20 +103,19 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval_clips(args: argparse.Namespace) -> int:
     import torch
 
-    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, evaluate_clips, synthetic_clips
+    from frontend.evaluate_clips import (ClipEvalSettings, dataset_clips, evaluate_clips, settings_for_checkpoint,
+                                         synthetic_clips)
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
-    s = ClipEvalSettings(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step,
-                         imu_mode=args.imu)
+    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
     if args.weights:
         model, ck = load_model(args.weights)
-        tc = ck.get("train_config", {})
-        s.width, s.height, s.edge_radius = tc.get("width", s.width), tc.get("height", s.height), tc.get(
-            "edge_radius", s.edge_radius)
+        s = settings_for_checkpoint(ck, **values)
     else:
         torch.manual_seed(0)
         model = DVINet().eval()
+        s = ClipEvalSettings(**values)
     if args.edge_radius is not None:
         s.edge_radius = args.edge_radius
     clips = synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)

@@ -47,6 +47,15 @@ class ClipEvalSettings:
         return 1 if self.with_imu else self.n_fixed
 
 
+def settings_for_checkpoint(ck: dict, **values) -> ClipEvalSettings:
+    """Settings from ``values``, at the clip size and graph radius the checkpoint ``ck`` trained with."""
+    s = ClipEvalSettings(**values)
+    tc = ck.get("train_config", {})
+    for key in ("width", "height", "edge_radius"):
+        setattr(s, key, tc.get(key, getattr(s, key)))
+    return s
+
+
 def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
     """Evenly spaced clips of a dataset folder, resized to the evaluation resolution (mono, first camera)."""
     from dvi_common.data.open import open_sequence

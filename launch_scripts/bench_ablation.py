@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from frontend.evaluate_clips import ClipEvalSettings, evaluate_clips, synthetic_clips
+from frontend.evaluate_clips import evaluate_clips, settings_for_checkpoint, synthetic_clips
 from frontend.train.trainer import load_model
 
 ROWS = (
@@ -43,12 +43,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model, ck = load_model(args.weights)
-    tc = ck.get("train_config", {})
     rows = []
     clip_cache: dict[bool, list] = {}
     for name, fm, imu in ROWS:
-        s = ClipEvalSettings(clips=args.clips, fm_mode=fm, imu_mode=imu, width=tc.get("width", 160),
-                             height=tc.get("height", 96), edge_radius=tc.get("edge_radius", 1))
+        s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=fm, imu_mode=imu)
         clips = clip_cache.setdefault(s.with_imu, synthetic_clips(s))
         t0 = time.time()
         res = evaluate_clips(model, clips, s, device=args.device)

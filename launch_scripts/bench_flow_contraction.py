@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from frontend.clip_solver import FLOW_CLAMP
-from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
+from frontend.evaluate_clips import settings_for_checkpoint, synthetic_clips
 from frontend.projective import coords_grid
 from frontend.train.trainer import load_model
 
@@ -64,8 +64,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model, ck = load_model(args.weights)
     tc = ck.get("train_config", {})
-    s = ClipEvalSettings(clips=args.clips, width=tc.get("width", 160), height=tc.get("height", 96),
-                         edge_radius=tc.get("edge_radius", 2))
+    s = settings_for_checkpoint(ck, clips=args.clips)
     res = contraction(model, synthetic_clips(s), OFFSETS_GRID_PX, args.iters)
     out = {"weights": args.weights, "step": ck.get("step"), "stage": tc.get("stage"), "clips": args.clips,
            "target_err_grid_px_by_offset": res}
