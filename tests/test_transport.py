@@ -290,6 +290,10 @@ def test_zenoh_wait_for_subscribers_counts(pair):
     second = a.subscribe("status")  # a local subscriber counts as well
     assert a.wait_for_subscribers("status", 2, RECV_TIMEOUT_S)
     first.close()
+    # the remote undeclaration reaches ``a`` after a network round trip: poll until the count drops
+    deadline = time.monotonic() + RECV_TIMEOUT_S
+    while a.wait_for_subscribers("status", 2, timeout=0.05) and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not a.wait_for_subscribers("status", 2, timeout=0.3)
     second.close()
 
