@@ -17,6 +17,7 @@ train:
   lr: 1.0e-4  # batch of one clip: a lower rate than DROID's 2.5e-4 (batch 4); 2.5e-4 diverged here
   steps: 20000
   checkpoint_every: 25
+  state_noise: 0.2  # stages 1-2: random kicks to the solver state at 20 % of the iterations, against the GRU anchoring on its own state (frontend/train/state_noise.py)
   autocast: auto  # the network's layers in bfloat16 where the hardware has native bf16 (1.5x faster steps measured on a Zen 4 CPU), else float32; the DBA mirror always float32
   losses:
     # the paper's four terms (pose 10, flow 0.05, repro 0.01, metric 0.01) plus a RAFT-style term on the

@@ -17,3 +17,4 @@ train:
   lr: 2.5e-4
   steps: 100000
   checkpoint_every: 500
+  state_noise: 0.2  # see configs/train_cpu.yaml

@@ -123,7 +123,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
              disps0: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_fixed: int, iters: int,
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
              settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
-             vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None) -> "ClipResult":
+             vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None,
+             perturb=None) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -134,6 +135,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         imu: :class:`frontend.dba.ImuTerms` between consecutive frames; imu_mode: off | fixed (w^u = 1) |
             learned (w^u of the edge k -> k+1); vel0: (N,3) initial velocities (clip frame).
         net_dtype: None (full precision) or a lower precision for the network's layers (``NET_DTYPES``).
+        perturb: training only: ``perturb(it, G, disps) -> (G, disps)`` applied to the state at the start of
+            each iteration (:class:`frontend.train.state_noise.StateKicks`); None leaves the state alone.
     """
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
@@ -159,6 +162,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     out = []
     for it in range(iters):
         G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
+        if perturb is not None:
+            G, disps = perturb(it, G, disps)
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
         flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)

@@ -29,6 +29,7 @@ from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
+from .state_noise import StateKicks
 
 log = logging.getLogger(__name__)
 
@@ -63,11 +64,13 @@ class TrainConfig:
     init_from: str = ""  # checkpoint of the previous stage
     device: str = "auto"  # auto | cpu | cuda[:k]
     autocast: str = "off"  # off | bf16 | auto: the network's layers in bfloat16 (frontend.clip_solver.NET_DTYPES)
+    state_noise: float = 0.0  # stages 1-2: probability of a state kick per iteration (see .state_noise)
     data: str = "synthetic"  # or a dataset folder with poses and depth (TartanAir, TUM RGB-D, ...), or a folder of them
     losses: LossWeights = field(default_factory=LossWeights)
 
 
 WARMUP_FRACTION = 0.01
+KICK_SEED_OFFSET = 1 << 40  # state-kick generator seed = clip seed + this (clip seeds stay far below)
 
 
 def lr_factor(step: int, total: int) -> float:
@@ -227,10 +230,15 @@ class Trainer:
             gen = torch.Generator().manual_seed(self.clip_seed())  # the perturbation is part of the data
             return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters,
                                                                            net_dtype=self.net_dtype))
+        kicks = None
+        if c.state_noise > 0 and c.stage in (1, 2):
+            # its own stream (offset seed), so the kicks do not change the clip's other random draws
+            gen = torch.Generator().manual_seed(self.clip_seed() + KICK_SEED_OFFSET)
+            kicks = StateKicks(c.state_noise, self.n_fixed(), c.iters, gen)
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
                        imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0,
-                       net_dtype=self.net_dtype)
+                       net_dtype=self.net_dtype, perturb=kicks)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
