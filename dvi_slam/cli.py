@@ -148,15 +148,15 @@ def cmd_confidence(args: argparse.Namespace) -> int:
 
     from frontend.clip_solver import run_clip
     from frontend.confidence_plots import confidence_summary, write_confidence_report
-    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, synthetic_clips
+    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, settings_for_checkpoint, synthetic_clips
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
-    s = ClipEvalSettings(clips=1, iters=args.iters, fm_mode="learned")
+    values = dict(clips=1, iters=args.iters, fm_mode="learned")
+    s = ClipEvalSettings(**values)
     if args.weights:
         model, ck = load_model(args.weights)
-        tc = ck.get("train_config", {})
-        s.width, s.height = tc.get("width", s.width), tc.get("height", s.height)
+        s = settings_for_checkpoint(ck, **values)
     else:
         torch.manual_seed(0)
         model = DVINet().eval()

@@ -220,3 +220,25 @@ def test_bf16_network_layers_stay_close_to_full_precision():
     assert not torch.equal(full.states[-1].target, low.states[-1].target)  # the layers really ran in bf16
     with pytest.raises(ValueError, match="autocast must be"):
         train_config_from({"autocast": "fp8"})
+
+
+def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1)
+    torch.manual_seed(0)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "confidence", "synthetic", "--weights",
+                        str(tmp_path / "run" / "last.pt"), "--iters", "3", "--out", str(tmp_path / "conf")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    summ = json.loads((tmp_path / "conf" / "summary.json").read_text())
+    assert summ["iteration"] == [1, 2, 3]
+    assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
+    for name in ("maps.png", "curve.png"):
+        with Image.open(tmp_path / "conf" / name) as im:
+            assert im.size[0] > 100
