@@ -65,6 +65,16 @@ def in_precision(net_dtype: torch.dtype | None, out_dtype: torch.dtype, fn, *arg
         return _as(out_dtype, fn(*args, **kwargs))
 
 
+def motion_input(coords0: torch.Tensor, coords1: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
+    """The update operator's motion input (E,4,h,w): induced flow ``coords1 - coords0`` and the residual
+    ``target - coords1`` of the previous iteration's targets (zero when there are none yet), clamped.
+
+    coords0 (E,h,w,2) or (h,w,2) grid; coords1, target (E,h,w,2) grid pixel coordinates."""
+    resd = torch.zeros_like(coords1) if target is None else target - coords1
+    flow = (coords1 - coords0).expand_as(coords1)
+    return torch.cat([flow, resd], -1).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
+
+
 def grid_intrinsics(intr_full: torch.Tensor) -> torch.Tensor:
     """Full-resolution (fx, fy, cx, cy) -> 1/8-grid intrinsics (pixel-centre convention)."""
     s = ENCODER_STRIDE
@@ -159,6 +169,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     net, inp = enc.net0[ii], enc.inp[ii]
     static = in_precision(net_dtype, inp.dtype, model.update.static_terms, inp)  # once per clip
     G, disps = G0, disps0
+    target = None
     out = []
     for it in range(iters):
         G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
@@ -166,8 +177,9 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             G, disps = perturb(it, G, disps)
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
-        flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net, delta, w_r, w_f, w_u = in_precision(net_dtype, images.dtype, model.update, net, inp, corr, flow, static)
+        motion = motion_input(coords0, coords1, None if target is None else target.detach())
+        net, delta, w_r, w_f, w_u = in_precision(net_dtype, images.dtype, model.update, net, inp, corr, motion,
+                                                 static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         weight = w_r.permute(0, 2, 3, 1)
         scale = fm_scale_for(fm_mode, it, iters, fm_base)

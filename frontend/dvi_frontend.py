@@ -23,7 +23,7 @@ from dvi_common.data.types import PinholeCamera
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
 
 from . import lie_torch as lie
-from .clip_solver import DISP_INIT, FLOW_CLAMP, grid_intrinsics, grid_inverse_depth
+from .clip_solver import DISP_INIT, grid_intrinsics, grid_inverse_depth, motion_input
 from .net.corr import CorrPyramid
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid, projective_transform
@@ -71,6 +71,15 @@ class _Keyframe:
     right_fmap: torch.Tensor | None = None  # (fdim,h,w) of the right image (stereo)
 
 
+@dataclass
+class _EdgeState:
+    """What an edge carries between iterations: the GRU state (hidden,h,w) and its last targets (h,w,2),
+    None before its first iteration."""
+
+    net: torch.Tensor
+    target: torch.Tensor | None = None
+
+
 class DviFrontend:
     """Keyframes, edges and network iterations for one monocular camera at the network's resolution.
 
@@ -95,9 +104,9 @@ class DviFrontend:
         self.h, self.w = camera.height // ENCODER_STRIDE, camera.width // ENCODER_STRIDE
         self.T_bc = torch.as_tensor(camera.T_bc, dtype=torch.float32)
         self.keyframes: list[_Keyframe] = []
-        self.hidden: dict[tuple[int, int], torch.Tensor] = {}  # (frame i, frame j) -> (hidden,h,w)
+        self.hidden: dict[tuple[int, int], _EdgeState] = {}  # (frame i, frame j) -> GRU state, last targets
         self.archive: dict[int, _Keyframe] = {}  # every keyframe (for the global phase; no appearance kept)
-        self.global_hidden: dict[tuple[int, int], torch.Tensor] = {}
+        self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
 
     # ------------------------------------------------------------------------------------ keyframes
     @torch.no_grad()
@@ -122,9 +131,9 @@ class DviFrontend:
         n = len(self.keyframes)
         for prev in self.keyframes[max(0, n - 1 - self.cfg.radius):n - 1]:
             for a, b in ((prev, kf), (kf, prev)):
-                self.hidden[(a.frame, b.frame)] = a.net0.clone()
+                self.hidden[(a.frame, b.frame)] = _EdgeState(a.net0.clone())
         if kf.right_fmap is not None:  # the stereo edge: (i, i) is left i -> right i
-            self.hidden[(kf.frame, kf.frame)] = kf.net0.clone()
+            self.hidden[(kf.frame, kf.frame)] = _EdgeState(kf.net0.clone())
         return True
 
     def _motion(self, last: _Keyframe, new: _Keyframe) -> float:
@@ -135,9 +144,9 @@ class DviFrontend:
         coords0 = coords_grid(self.h, self.w, last.fmap.dtype)[None]
         coords1 = coords0.clone()
         net = last.net0[None]
-        for _ in range(MOTION_ITERATIONS):
-            flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-            net, delta, _, _, _ = self.model.update(net, last.inp[None], corr_fn(coords1), flow)
+        for _ in range(MOTION_ITERATIONS):  # each update starts at the previous targets: zero residual
+            net, delta, _, _, _ = self.model.update(net, last.inp[None], corr_fn(coords1),
+                                                    motion_input(coords0, coords1))
             coords1 = coords1 + delta.permute(0, 2, 3, 1)
         return float((coords1 - coords0).norm(dim=-1).mean())
 
@@ -172,7 +181,7 @@ class DviFrontend:
             return None
         for e in edges:
             if e not in self.global_hidden:
-                self.global_hidden[e] = self.archive[e[0]].net0.clone()
+                self.global_hidden[e] = _EdgeState(self.archive[e[0]].net0.clone())
         return self._run_edges(state, edges, self.global_hidden, self.archive, iteration, feature_metric=False,
                                global_phase=True)
 
@@ -193,13 +202,16 @@ class DviFrontend:
         f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
         corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
         coords0 = coords_grid(self.h, self.w, coords1.dtype)
-        flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
-        net = torch.stack([hidden[e] for e in edges])
+        # the residual input: each edge's previous targets against the correspondences induced by the
+        # backend's new estimate (zero for an edge's first iteration)
+        prev = torch.stack([hidden[e].target if hidden[e].target is not None else coords1[k]
+                            for k, e in enumerate(edges)])
+        net = torch.stack([hidden[e].net for e in edges])
         inp = torch.stack([by_frame[a].inp for a, _ in edges])
-        net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, flow)
-        for e, h in zip(edges, net):
-            hidden[e] = h
+        net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, motion_input(coords0, coords1, prev))
         target = coords1 + delta.permute(0, 2, 3, 1)
+        for k, e in enumerate(edges):
+            hidden[e] = _EdgeState(net[k], target[k])
         appearance = {}
         if feature_metric:
             for k in self.keyframes:

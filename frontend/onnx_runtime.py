@@ -17,6 +17,7 @@ import torch.nn as nn
 from .net.config import NetConfig
 from .net.corr import CorrPyramid
 from .net.model import DVINet, Encoded
+from .net.update import MOTION_CHANNELS
 
 OPSET = 17
 ENCODER_FILE = "encoder.onnx"
@@ -38,8 +39,8 @@ class _UpdateGraph(nn.Module):
         super().__init__()
         self.update = model.update
 
-    def forward(self, net, inp, corr, flow):
-        return self.update(net, inp, corr, flow)
+    def forward(self, net, inp, corr, motion):
+        return self.update(net, inp, corr, motion)
 
 
 def export_onnx(model: DVINet, out_dir: str | Path, height: int, width: int) -> tuple[Path, Path]:
@@ -58,12 +59,12 @@ def export_onnx(model: DVINet, out_dir: str | Path, height: int, width: int) -> 
                                         "app": {0: "n", 2: "H", 3: "W"}})
         h, w = height // 8, width // 8
         args = (torch.rand(3, c.hidden, h, w), torch.rand(3, c.cdim, h, w), torch.rand(3, c.corr_channels, h, w),
-                torch.rand(3, 2, h, w))
+                torch.rand(3, MOTION_CHANNELS, h, w))
         dyn = {0: "e", 2: "h", 3: "w"}
         torch.onnx.export(_UpdateGraph(model), args, str(upd_path), opset_version=OPSET, dynamo=False,
-                          input_names=["net", "inp", "corr", "flow"],
+                          input_names=["net", "inp", "corr", "motion"],
                           output_names=["net_out", "delta", "w_r", "w_f", "w_u"],
-                          dynamic_axes={"net": dyn, "inp": dyn, "corr": dyn, "flow": dyn, "net_out": dyn,
+                          dynamic_axes={"net": dyn, "inp": dyn, "corr": dyn, "motion": dyn, "net_out": dyn,
                                         "delta": dyn, "w_r": dyn, "w_f": dyn, "w_u": {0: "e"}})
     return enc_path, upd_path
 
@@ -79,6 +80,10 @@ class OnnxDVINet:
         providers = providers or ["CPUExecutionProvider"]
         self._enc = ort.InferenceSession(str(d / ENCODER_FILE), providers=providers)
         self._upd = ort.InferenceSession(str(d / UPDATE_FILE), providers=providers)
+        names = [i.name for i in self._upd.get_inputs()]
+        if "motion" not in names:
+            raise ValueError(f"{d / UPDATE_FILE} takes {names}: exported by an older version (flow-only motion "
+                             "input); export it again from the checkpoint (dvi-slam export-onnx)")
 
     def encode(self, images: torch.Tensor, appearance: bool = True) -> Encoded:
         fmap, net0, inp, app = self._enc.run(None, {"images": images.detach().cpu().numpy().astype(np.float32)})
@@ -103,7 +108,7 @@ class _OrtUpdate:
     def static_terms(self, inp: torch.Tensor) -> None:
         return None
 
-    def __call__(self, net, inp, corr, flow, static=None):
+    def __call__(self, net, inp, corr, motion, static=None):
         feeds = {k: v.detach().cpu().numpy().astype(np.float32)
-                 for k, v in (("net", net), ("inp", inp), ("corr", corr), ("flow", flow))}
+                 for k, v in (("net", net), ("inp", inp), ("corr", corr), ("motion", motion))}
         return tuple(torch.from_numpy(o) for o in self._session.run(None, feeds))

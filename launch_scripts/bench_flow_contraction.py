@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from frontend.clip_solver import FLOW_CLAMP
+from frontend.clip_solver import motion_input
 from frontend.evaluate_clips import settings_for_checkpoint, synthetic_clips
 from frontend.projective import coords_grid
 from frontend.train.trainer import load_model
@@ -41,13 +41,15 @@ def contraction(model, clips, offsets, iters: int) -> dict:
                 base = coords_grid(h, w, c.images.dtype).expand(E, h, w, 2)
                 d = torch.randn(E, 1, 1, 2, generator=gen)
                 coords1 = c.coords_gt + off * d / d.norm(dim=-1, keepdim=True)
-                flow = (coords1 - base).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
                 net, inp = enc.net0[c.ii], enc.inp[c.ii]
                 static = model.update.static_terms(inp)
                 v = c.valid_gt
+                target = None  # the held correspondences: the residual input is the previous revision
                 for it in range(iters):
-                    net, delta, *_ = model.update(net, inp, corr_fn(coords1), flow, static)
-                    e = (coords1 + delta.permute(0, 2, 3, 1) - c.coords_gt).norm(dim=-1)
+                    net, delta, *_ = model.update(net, inp, corr_fn(coords1), motion_input(base, coords1, target),
+                                                  static)
+                    target = coords1 + delta.permute(0, 2, 3, 1)
+                    e = (target - c.coords_gt).norm(dim=-1)
                     errs[n, it] = float((e * v).sum() / v.sum())
         out[str(off)] = errs.mean(0).round(4).tolist()
     return out

@@ -210,3 +210,31 @@ def test_stereo_runs_with_stereo_edges(sequence, stereo_sequence, tmp_path, sens
     f = seq.frame(0)
     fe.add_frame(0, float(seq.frame_times[0]), f.images[seq.camera.name], f.images[seq.cameras[1].name])
     assert (0, 0) in fe.hidden  # the left -> right edge of the keyframe
+
+
+def test_frontend_feeds_each_edge_its_previous_targets_as_the_residual(sequence):
+    from dvi_common.payloads import Header, StatePayload
+
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    model = DVINet(TINY).eval()
+    seen = []
+    fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=1))
+    for i in range(2):
+        fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+    model.update.register_forward_pre_hook(lambda mod, args: seen.append(args[3].clone()))  # the motion input
+    K = 2
+    T_wb = np.stack([np.eye(4)] * K)
+    T_wb[1, 0, 3] = 0.05
+    state = StatePayload(Header("state", 0, 0.0), np.arange(K), seq.frame_times[:K], T_wb, np.zeros((K, 3)),
+                         np.zeros((K, 3)), np.zeros((K, 3)), {k: fe.initial_depth() for k in range(K)})
+    fe.iterate(state)
+    first = fe.hidden[(0, 1)].target.clone()
+    fe.iterate(state)  # the same estimate: the residual is exactly the first iteration's revision
+    assert torch.equal(seen[0][:, 2:], torch.zeros_like(seen[0][:, 2:]))
+    k = list(fe.hidden).index((0, 1))  # the frontend's edge order
+    flow = seen[1][k, :2].permute(1, 2, 0)
+    coords0 = torch.stack(torch.meshgrid(torch.arange(fe.h), torch.arange(fe.w), indexing="ij")[::-1], -1)
+    assert torch.allclose(seen[1][k, 2:].permute(1, 2, 0), first - (coords0 + flow), atol=1e-5)
+    assert not torch.equal(fe.hidden[(0, 1)].target, first)  # the targets move on

@@ -28,7 +28,7 @@ def test_shapes_and_ranges():
     from frontend.projective import coords_grid
     c = corr(coords_grid(8, 12).expand(len(ii), 8, 12, 2))
     assert c.shape == (len(ii), TINY.corr_channels, 8, 12)
-    net, delta, w_r, w_f, w_u = m.update(e.net0[ii], e.inp[ii], c, torch.zeros(len(ii), 2, 8, 12))
+    net, delta, w_r, w_f, w_u = m.update(e.net0[ii], e.inp[ii], c, torch.zeros(len(ii), 4, 8, 12))
     assert delta.shape == (len(ii), 2, 8, 12) and w_f.shape == (len(ii), 1, 8, 12) and w_u.shape == (len(ii),)
     assert (w_r > 0).all() and (w_r < 1).all() and (w_u > 0).all() and (w_u < 2).all()
     with pytest.raises(ValueError):
@@ -59,7 +59,7 @@ def test_training_steps_reduce_loss_on_a_fixed_clip():
     torch.manual_seed(0)
     m = DVINet(TINY)
     clip = synthetic_clip(123, 96, 64, n_frames=3, edge_radius=1)
-    opt = torch.optim.Adam(m.parameters(), 3e-3)
+    opt = torch.optim.Adam(m.parameters(), 2e-3)  # 3e-3 bounced once the motion input had its residual channels
     losses = []
     for _ in range(15):
         res = run_clip(m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 2)
@@ -164,9 +164,9 @@ def test_static_context_terms_give_the_same_update():
     net = torch.randn(E, TINY.hidden, h, w)
     inp = torch.randn(E, TINY.cdim, h, w)
     corr = torch.randn(E, TINY.corr_channels, h, w)
-    flow = torch.randn(E, 2, h, w)
-    full = upd(net, inp, corr, flow)
-    fast = upd(net, inp, corr, flow, upd.static_terms(inp))
+    motion = torch.randn(E, 4, h, w)
+    full = upd(net, inp, corr, motion)
+    fast = upd(net, inp, corr, motion, upd.static_terms(inp))
     for a, b in zip(full, fast):
         assert torch.allclose(a, b, atol=1e-5)
 

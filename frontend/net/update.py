@@ -7,6 +7,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 HEAD_WIDTH = 64
+MOTION_CHANNELS = 4
+"""Motion input per grid point, as DROID: the induced flow (2) and the residual of the previous targets
+against the induced correspondences (2), which tells the GRU where the solver disagreed with it."""
 IMU_WEIGHT_MAX = 2.0  # w^u in (0, 2): the network may down- or up-weight the preintegration information
 
 
@@ -57,7 +60,8 @@ class UpdateOperator(nn.Module):
     """One GRU iteration over all edges.
 
     Inputs per edge (E edges, h x w grid): hidden ``net`` (E,hidden,h,w), context ``inp`` (E,cdim,h,w),
-    correlation lookup ``corr`` (E,corr_ch,h,w), current flow ``flow`` (E,2,h,w) (grid pixels).
+    correlation lookup ``corr`` (E,corr_ch,h,w), ``motion`` (E,4,h,w) (grid pixels, see
+    :func:`frontend.clip_solver.motion_input`).
     Outputs: net, delta (E,2,h,w) flow revision, w_r (E,2,h,w), w_f (E,1,h,w) in (0,1), w_u (E,) in (0,2).
     """
 
@@ -65,7 +69,7 @@ class UpdateOperator(nn.Module):
         super().__init__()
         self.corr_enc = nn.Sequential(nn.Conv2d(corr_ch, 96, 1), nn.ReLU(), nn.Conv2d(96, 64, 3, padding=1),
                                       nn.ReLU())
-        self.flow_enc = nn.Sequential(nn.Conv2d(2, 32, 7, padding=3), nn.ReLU(), nn.Conv2d(32, 32, 3, padding=1),
+        self.flow_enc = nn.Sequential(nn.Conv2d(MOTION_CHANNELS, 32, 7, padding=3), nn.ReLU(), nn.Conv2d(32, 32, 3, padding=1),
                                       nn.ReLU())
         self.gru = ConvGRU(hidden, 64 + 32 + cdim)
         self.delta = _head(hidden, 2)
@@ -77,10 +81,10 @@ class UpdateOperator(nn.Module):
         """The context's share of the GRU convolutions, the same at every iteration (pass to forward)."""
         return self.gru.static_terms(inp)
 
-    def forward(self, net, inp, corr, flow, static: tuple[torch.Tensor, ...] | None = None):
+    def forward(self, net, inp, corr, motion, static: tuple[torch.Tensor, ...] | None = None):
         """One iteration; ``static`` (from :meth:`static_terms` of this ``inp``) skips recomputing the
         context's share of the GRU."""
-        motion = [self.corr_enc(corr), self.flow_enc(flow)]
+        motion = [self.corr_enc(corr), self.flow_enc(motion)]
         if static is None:
             net = self.gru(net, torch.cat(motion + [inp], 1))
         else:
@@ -90,3 +94,14 @@ class UpdateOperator(nn.Module):
         w_f = torch.sigmoid(self.w_f(net))
         w_u = IMU_WEIGHT_MAX * torch.sigmoid(F.adaptive_avg_pool2d(self.w_u(net), 1)).reshape(-1)
         return net, delta, w_r, w_f, w_u
+
+
+def upgrade_state_dict(state: dict) -> dict:
+    """A state dict of an older network (motion input = induced flow only, 2 channels) for this one: the
+    residual channels get zero weights, so the upgraded network computes exactly what the old one did."""
+    key = "update.flow_enc.0.weight"
+    w = state.get(key)
+    if w is not None and w.shape[1] < MOTION_CHANNELS:
+        pad = w.new_zeros(w.shape[0], MOTION_CHANNELS - w.shape[1], *w.shape[2:])
+        state = {**state, key: torch.cat([w, pad], 1)}
+    return state

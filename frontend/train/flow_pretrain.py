@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import lie_torch as lie
-from ..clip_solver import DISP_INIT, FLOW_CLAMP, grid_intrinsics, in_precision
+from ..clip_solver import DISP_INIT, grid_intrinsics, in_precision, motion_input
 from ..net.model import DVINet
 from ..projective import coords_grid, projective_transform
 from .data import ClipTensors
@@ -80,9 +80,9 @@ def flow_refine_loss(model: DVINet, clip: ClipTensors, gen: torch.Generator,
     total = clip.coords_gt.new_zeros(())
     for it in range(s.iters):
         coords1 = coords1.detach()
-        flow = (coords1 - coords0).permute(0, 3, 1, 2).clamp(-FLOW_CLAMP, FLOW_CLAMP)
+        # no solver: each iteration starts at the previous targets, so the residual input is zero
         net, delta, _, _, _ = in_precision(s.net_dtype, clip.images.dtype, model.update, net, inp, corr_fn(coords1),
-                                           flow, static)
+                                           motion_input(coords0, coords1), static)
         target = coords1 + delta.permute(0, 2, 3, 1)
         err = flow_epe(target, clip.coords_gt, v)
         total = total + ITER_DECAY ** (s.iters - 1 - it) * err

@@ -25,6 +25,7 @@ from ..clip_solver import resolve_net_dtype, run_clip
 from ..device import resolve_device
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
+from ..net.update import upgrade_state_dict
 from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
@@ -120,11 +121,24 @@ def save_checkpoint(path: Path, model, opt, sched, step: int, net_cfg: NetConfig
     os.replace(tmp, path)
 
 
+def pad_optimizer_state(opt: torch.optim.Optimizer) -> None:
+    """After :func:`upgrade_state_dict` widened a weight's input channels: zero-pad its optimiser moments the
+    same way (dim 1), so an older run resumes with the new inputs starting from no history."""
+    for group in opt.param_groups:
+        for p in group["params"]:
+            for name, v in opt.state.get(p, {}).items():
+                if torch.is_tensor(v) and v.dim() == p.dim() and v.shape != p.shape:
+                    if v.shape[0] != p.shape[0] or v.shape[2:] != p.shape[2:] or v.shape[1] > p.shape[1]:
+                        raise ValueError(f"optimiser state {name} {tuple(v.shape)} does not fit {tuple(p.shape)}")
+                    pad = v.new_zeros(v.shape[0], p.shape[1] - v.shape[1], *v.shape[2:])
+                    opt.state[p][name] = torch.cat([v, pad], 1)
+
+
 def load_model(path: str | Path, map_location="cpu") -> tuple[DVINet, dict]:
     """Model (eval mode) and the raw checkpoint dict."""
     ck = torch.load(path, map_location=map_location, weights_only=False)
     model = DVINet(net_config_from(ck["net_config"]))
-    model.load_state_dict(ck["model"])
+    model.load_state_dict(upgrade_state_dict(ck["model"]))
     model.eval()
     return model, ck
 
@@ -167,7 +181,7 @@ class Trainer:
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
-            self.model.load_state_dict(prev["model"])
+            self.model.load_state_dict(upgrade_state_dict(prev["model"]))
         self.model.to(self.device)
         params = set_trainable(self.model, train_cfg.stage)
         self.dist = init_from_env(self.device)
@@ -183,8 +197,9 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, self.cfg.steps))
         self.step = 0
         if ck_path.is_file():
-            self.model.load_state_dict(ck["model"])
+            self.model.load_state_dict(upgrade_state_dict(ck["model"]))
             self.opt.load_state_dict(ck["optimizer"])
+            pad_optimizer_state(self.opt)
             self.step = int(ck["step"])
             self._set_step_lr()
             torch.set_rng_state(ck["torch_rng"])
