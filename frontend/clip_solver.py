@@ -146,7 +146,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             learned (w^u of the edge k -> k+1); vel0: (N,3) initial velocities (clip frame).
         net_dtype: None (full precision) or a lower precision for the network's layers (``NET_DTYPES``).
         perturb: training only: ``perturb(it, G, disps) -> (G, disps)`` applied to the state at the start of
-            each iteration (:class:`frontend.train.state_noise.StateKicks`); None leaves the state alone.
+            each iteration (:class:`frontend.train.state_noise.StateKicks`; it returns its inputs themselves
+            when it does not kick); None leaves the state alone.
     """
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
@@ -174,7 +175,14 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     for it in range(iters):
         G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
         if perturb is not None:
-            G, disps = perturb(it, G, disps)
+            Gk, dk = perturb(it, G, disps)
+            if target is not None and (Gk is not G or dk is not disps):
+                # carry the kick into the previous targets too, so the residual input does not reveal it and
+                # the operator has to find the error in the correlation volume
+                before, _ = projective_transform(G, disps, intr, ii, jj)
+                after, _ = projective_transform(Gk, dk, intr, ii, jj)
+                target = target + (after - before)
+            G, disps = Gk, dk
         coords1, _ = projective_transform(G, disps, intr, ii, jj)
         corr = corr_fn(coords1)
         motion = motion_input(coords0, coords1, None if target is None else target.detach())

@@ -89,3 +89,25 @@ def test_training_with_kicks_resumes_exactly_and_differs_from_without(tmp_path):
     c.run(progress=False)
     assert any(not torch.equal(pa, pc) for pa, pc in zip(a.model.state_dict().values(),
                                                           c.model.state_dict().values()))
+
+
+def test_a_kick_does_not_show_in_the_residual_input():
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    clip = synthetic_clip(11, 64, 48, n_frames=3, edge_radius=1)
+    seen = []
+    m.update.register_forward_pre_hook(lambda mod, args: seen.append(args[3].clone()))
+
+    def kick_at_one(it, G, disps):
+        return kick_state(G, disps, 2, torch.Generator().manual_seed(0), 1.0) if it == 1 else (G, disps)
+
+    with torch.no_grad():
+        res = run_clip(m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 2, perturb=kick_at_one)
+    s0 = res.states[0]
+    resd_unkicked = (s0.target - s0.coords).permute(0, 3, 1, 2)
+    assert torch.allclose(seen[1][:, 2:], resd_unkicked, atol=1e-4)
+    # while the flow input does show the kicked state
+    from frontend.projective import coords_grid
+
+    flow_unkicked = (s0.coords - coords_grid(*s0.coords.shape[1:3])).permute(0, 3, 1, 2)
+    assert (seen[1][:, :2] - flow_unkicked).abs().max() > 0.05
