@@ -106,6 +106,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     from frontend.evaluate_clips import (ClipEvalSettings, dataset_clips, evaluate_clips, settings_for_checkpoint,
                                          synthetic_clips)
     from frontend.net.model import DVINet
+    from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
     from frontend.train.trainer import load_model
 
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
@@ -118,10 +119,13 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         s = ClipEvalSettings(**values)
     if args.edge_radius is not None:
         s.edge_radius = args.edge_radius
-    clips = synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
+    seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
+    clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
     res["dataset"] = args.dataset
+    if args.dataset == "synthetic":
+        res["split"], res["first_seed"] = args.split, seed0
     if args.json:
         print(json.dumps(res))
     else:
@@ -365,6 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     c.add_argument("--edge-radius", type=int, default=None,
                    help="clip graph: edges between frames at most this far apart (default: as trained)")
+    c.add_argument("--split", choices=["held-out", "validation"], default="held-out",
+                   help="synthetic seeds: held-out (from 10,000,000: report these) or validation (from "
+                        "5,000,000: for choosing between checkpoints); neither is ever trained on")
     c.set_defaults(func=cmd_eval_clips)
 
     x = sub.add_parser("export-onnx", help="export a checkpoint's encoders and update operator to ONNX")

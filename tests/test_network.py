@@ -242,3 +242,25 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     for name in ("maps.png", "curve.png"):
         with Image.open(tmp_path / "conf" / name) as im:
             assert im.size[0] > 100
+
+
+def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
+
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1)
+    torch.manual_seed(0)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    out = {}
+    for split in ("held-out", "validation"):
+        r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "eval-clips", "synthetic", "--weights",
+                            str(tmp_path / "run" / "last.pt"), "--clips", "2", "--iters", "1", "--split", split,
+                            "--json"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[split] = json.loads(r.stdout)
+    assert out["held-out"]["first_seed"] == HELD_OUT_SEED_START
+    assert out["validation"]["first_seed"] == VALIDATION_SEED_START
+    assert out["held-out"]["pose_err_init"] != out["validation"]["pose_err_init"]  # other worlds

@@ -19,6 +19,10 @@ from ..net.model import ENCODER_STRIDE
 from ..projective import projective_transform
 
 HELD_OUT_SEED_START = 10_000_000
+VALIDATION_SEED_START = 5_000_000
+"""Seeds for choosing between checkpoints of a run (``eval-clips --split validation``): like the held-out
+ones never trained on (a run's clip seeds stay far below), and kept apart so the reported numbers are not
+the ones a choice was made on."""
 BIAS_PRIOR_GYRO = 0.01  # rad/s: prior std of the biases in visual-inertial clips (calibrated IMU)
 BIAS_PRIOR_ACCEL = 0.1  # m/s^2
 TRAIN_SEED_START = 0
