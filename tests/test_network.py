@@ -264,3 +264,24 @@ def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
     assert out["held-out"]["first_seed"] == HELD_OUT_SEED_START
     assert out["validation"]["first_seed"] == VALIDATION_SEED_START
     assert out["held-out"]["pose_err_init"] != out["validation"]["pose_err_init"]  # other worlds
+
+
+def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=2, edge_radius=1)
+    torch.manual_seed(0)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    script = Path(__file__).resolve().parents[1] / "launch_scripts" / "bench_fixed_point.py"
+    out = tmp_path / "fp.json"
+    r = subprocess.run([sys.executable, str(script), "--weights", str(tmp_path / "run" / "last.pt"), "--clips", "2",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["clips"] == 2 and len(d["per_clip"]) == 2
+    for row in d["per_clip"]:
+        assert all(np.isfinite(v) for v in row.values())
+        assert row["pose_err_init"] > 0 and row["target_epe_at_truth_grid_px"] >= 0
