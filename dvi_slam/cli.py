@@ -82,7 +82,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     net_d, train_d = load_config_file(args.config)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
                              init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after,
-                             device=args.device, data=args.data, state_noise=args.state_noise)
+                             device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
     if trainer.dist.enabled:
@@ -397,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init-from", default=None, help="checkpoint of the previous stage")
     t.add_argument("--seed", type=int, default=None, help="first training world seed")
     t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
+    t.add_argument("--lr", type=float, default=None, help="peak learning rate (the config's by default)")
     t.add_argument("--state-noise", type=float, default=None,
                    help="stages 1-2: probability of a random kick to the solver state per iteration (0: off)")
     t.add_argument("--device", default=None, help="auto (CUDA when present, the default), cpu or cuda[:k]")
