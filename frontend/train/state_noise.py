@@ -47,8 +47,8 @@ class StateKicks:
 
     def __call__(self, it: int, G: torch.Tensor, disps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """State at the start of iteration ``it``: G (N,4,4) camera-from-world, disps (N,h,w) -> kicked copies
-        (or the inputs unchanged). One uniform draw per eligible iteration, whatever the outcome, so the
-        random stream does not depend on the state."""
+        (the inputs themselves when there is no kick). Each eligible iteration takes two uniform draws (kick or
+        not, size) and a kick its twists and depth factors: the stream never depends on the state."""
         if it < 1 or it >= self.iters - self.quiet_last:
             return G, disps
         draw = torch.rand(2, generator=self.gen)
