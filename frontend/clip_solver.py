@@ -213,6 +213,25 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     return ClipResult(out, enc.app)
 
 
+def held_revisions(model: DVINet, images: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, coords1: torch.Tensor,
+                   iters: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Update-operator iterations with the correspondences held at ``coords1`` (E,h,w,2) and no solver (the
+    diagnostics' probe): the targets (E,h,w,2) and w^r (E,h,w,2) after each iteration. Each iteration's
+    residual input is the previous revision. images (N,1,H,W); ii, jj (E,) edges."""
+    enc = model.encode(images, appearance=False)
+    corr = model.correlation(enc, ii, jj)(coords1)  # the lookup depends only on the held correspondences
+    h, w = coords1.shape[1:3]
+    coords0 = coords_grid(h, w, images.dtype, images.device)
+    net, inp = enc.net0[ii], enc.inp[ii]
+    static = model.update.static_terms(inp)
+    target, out = None, []
+    for _ in range(iters):
+        net, delta, w_r, _, _ = model.update(net, inp, corr, motion_input(coords0, coords1, target), static)
+        target = coords1 + delta.permute(0, 2, 3, 1)
+        out.append((target, w_r.permute(0, 2, 3, 1)))
+    return out
+
+
 @dataclass
 class ClipResult:
     """Per-iteration states and the appearance features (N,adim,H,W) (None when fm_mode is off)."""

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from frontend.clip_solver import DISP_INIT, grid_intrinsics, motion_input, run_clip
+from frontend.clip_solver import DISP_INIT, grid_intrinsics, held_revisions, run_clip
 from frontend.dba import dba_step
 from frontend.evaluate_clips import settings_for_checkpoint, synthetic_clips
-from frontend.projective import coords_grid, projective_transform
+from frontend.projective import projective_transform
 from frontend.train.losses import flow_epe, free_pose_translation_error
 from frontend.train.trainer import load_model
 
@@ -30,21 +30,9 @@ SOLVE_STEPS = 30  # DBA steps on the fixed targets (converged well before this o
 
 def targets_at_truth(model, c, iters: int):
     """Targets (E,h,w,2) and weights (E,h,w,2) after ``iters`` operator iterations at the ground-truth state."""
-    intr = grid_intrinsics(c.intr)
-    enc = model.encode(c.images, appearance=False)
-    corr_fn = model.correlation(enc, c.ii, c.jj)
-    E, h, w = c.coords_gt.shape[:3]
-    coords0 = coords_grid(h, w, c.images.dtype)
     disps = torch.where(c.disps_gt > 0, c.disps_gt, torch.full_like(c.disps_gt, DISP_INIT))
-    coords1, _ = projective_transform(c.G_gt, disps, intr, c.ii, c.jj)
-    net, inp = enc.net0[c.ii], enc.inp[c.ii]
-    static = model.update.static_terms(inp)
-    target = None
-    for _ in range(iters):
-        net, delta, w_r, _, _ = model.update(net, inp, corr_fn(coords1), motion_input(coords0, coords1, target),
-                                             static)
-        target = coords1 + delta.permute(0, 2, 3, 1)
-    return target, w_r.permute(0, 2, 3, 1)
+    coords1, _ = projective_transform(c.G_gt, disps, grid_intrinsics(c.intr), c.ii, c.jj)
+    return held_revisions(model, c.images, c.ii, c.jj, coords1, iters)[-1]
 
 
 def main() -> None:

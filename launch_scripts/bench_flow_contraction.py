@@ -17,9 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from frontend.clip_solver import motion_input
+from frontend.clip_solver import held_revisions
 from frontend.evaluate_clips import settings_for_checkpoint, synthetic_clips
-from frontend.projective import coords_grid
 from frontend.train.trainer import load_model
 
 OFFSETS_GRID_PX = (0.0, 0.25, 0.5, 1.0, 2.0)
@@ -35,20 +34,10 @@ def contraction(model, clips, offsets, iters: int) -> dict:
         errs = np.zeros((len(clips), iters))
         for n, c in enumerate(clips):
             with torch.no_grad():
-                enc = model.encode(c.images, appearance=False)
-                corr_fn = model.correlation(enc, c.ii, c.jj)
-                E, h, w = c.coords_gt.shape[:3]
-                base = coords_grid(h, w, c.images.dtype).expand(E, h, w, 2)
-                d = torch.randn(E, 1, 1, 2, generator=gen)
+                d = torch.randn(c.coords_gt.shape[0], 1, 1, 2, generator=gen)
                 coords1 = c.coords_gt + off * d / d.norm(dim=-1, keepdim=True)
-                net, inp = enc.net0[c.ii], enc.inp[c.ii]
-                static = model.update.static_terms(inp)
                 v = c.valid_gt
-                target = None  # the held correspondences: the residual input is the previous revision
-                for it in range(iters):
-                    net, delta, *_ = model.update(net, inp, corr_fn(coords1), motion_input(base, coords1, target),
-                                                  static)
-                    target = coords1 + delta.permute(0, 2, 3, 1)
+                for it, (target, _) in enumerate(held_revisions(model, c.images, c.ii, c.jj, coords1, iters)):
                     e = (target - c.coords_gt).norm(dim=-1)
                     errs[n, it] = float((e * v).sum() / v.sum())
         out[str(off)] = errs.mean(0).round(4).tolist()
