@@ -12,12 +12,11 @@ from dvi_common.errors import DataError
 from dvi_common.synth.asl_writer import write_asl
 from dvi_common.synth.generator import SynthConfig
 from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, evaluate_clips
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
 from frontend.train.dataset_source import DatasetClipSampler, sequence_folders
 from frontend.train.trainer import TrainConfig, Trainer
 
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 EUROC_EXCERPT = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
 

@@ -8,12 +8,11 @@ import sys
 
 import torch
 
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
 from frontend.train.data import synthetic_clip
 from frontend.train.trainer import TrainConfig, Trainer, save_checkpoint
 
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 SEED = 500
 GRAD_FLOOR = 2e-6  # typical gradients here are 1e-5 .. 5e-4
 

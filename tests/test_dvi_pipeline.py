@@ -16,11 +16,9 @@ from dvi_common.synth.generator import SynthConfig
 from dvi_common.trajectory_io import read_tum
 from dvi_slam.dvi_run import run_dvi_sequential
 from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
 from frontend.train.trainer import TrainConfig, save_checkpoint
-
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,11 @@ from __future__ import annotations
 import torch
 
 from frontend.clip_solver import FLOW_CLAMP, motion_input
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
 from frontend.net.update import MOTION_CHANNELS, upgrade_state_dict
 from frontend.train.trainer import STAGE_TRAINABLE, TrainConfig, Trainer, load_model
 
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 KEY = "update.flow_enc.0.weight"
 
 

@@ -7,14 +7,12 @@ import pytest
 import torch
 
 from frontend.clip_solver import clip_edges, fm_scale_for, run_clip
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.corr import CorrPyramid
 from frontend.net.model import DVINet
 from frontend.train.data import make_clip_tensors, synthetic_clip
 from frontend.train.losses import clip_loss
 from frontend.train.trainer import TrainConfig, Trainer
-
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 
 
 def test_shapes_and_ranges():

@@ -6,13 +6,11 @@ import torch
 
 from frontend import lie_torch as lie
 from frontend.clip_solver import run_clip
-from frontend.net.config import NetConfig
+from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
 from frontend.train.data import synthetic_clip
 from frontend.train.state_noise import KICK_POSE_M, StateKicks, kick_state
 from frontend.train.trainer import TrainConfig, Trainer
-
-TINY = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
 
 
 def _state(n=5, h=4, w=6):

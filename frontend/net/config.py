@@ -34,6 +34,10 @@ class NetConfig:
         return self.corr_levels * (2 * self.corr_radius + 1) ** 2
 
 
+TINY_NET = NetConfig(fdim=16, hidden=16, cdim=16, corr_levels=2, corr_radius=2, adim=4, unet_base=8, enc_base=8)
+"""The smallest sensible network: every code path at a fraction of the cost (tests and smoke runs)."""
+
+
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping (empty file -> {})."""
     data = yaml.safe_load(Path(path).read_text()) or {}
