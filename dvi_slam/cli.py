@@ -157,13 +157,13 @@ def cmd_confidence(args: argparse.Namespace) -> int:
     from frontend.train.trainer import load_model
 
     values = dict(clips=1, iters=args.iters, fm_mode="learned")
-    s = ClipEvalSettings(**values)
     if args.weights:
         model, ck = load_model(args.weights)
         s = settings_for_checkpoint(ck, **values)
     else:
         torch.manual_seed(0)
         model = DVINet().eval()
+        s = ClipEvalSettings(**values)
     clip = (synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s))[0]
     with torch.no_grad():
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, s.n_fixed, s.iters,
