@@ -18,6 +18,9 @@ train:
   steps: 20000
   checkpoint_every: 25
   state_noise: 0.2  # stages 1-2: random kicks to the solver state at 20 % of the iterations, against the GRU anchoring on its own state (frontend/train/state_noise.py)
+  ema_decay: 0.999  # weight average over ~1000 steps, used for evaluation and the next stage (frontend/train/weight_average.py)
+  validate_every: 250  # 48 validation clips (about a minute) every 250 steps; best.pt keeps the best (frontend/train/validation.py)
+  validate_clips: 48
   autocast: auto  # the network's layers in bfloat16 where the hardware has native bf16 (1.5x faster steps measured on a Zen 4 CPU), else float32; the DBA mirror always float32
   losses:
     # the paper's four terms (pose 10, flow 0.05, repro 0.01, metric 0.01) plus a RAFT-style term on the

@@ -18,3 +18,6 @@ train:
   steps: 100000
   checkpoint_every: 500
   state_noise: 0.2  # see configs/train_cpu.yaml
+  ema_decay: 0.999  # see configs/train_cpu.yaml
+  validate_every: 2000  # see configs/train_cpu.yaml
+  validate_clips: 48

@@ -77,12 +77,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from frontend.net.config import net_config_from
-    from frontend.train.trainer import Trainer, load_config_file, train_config_from
+    from frontend.train.trainer import Trainer, apply_overrides, load_config_file, train_config_from
 
     net_d, train_d = load_config_file(args.config)
+    train_d = apply_overrides(train_d, args.set)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
                              init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after,
-                             device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr)
+                             device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr,
+                             ema_decay=args.ema_decay)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
     if trainer.dist.enabled:
@@ -111,7 +113,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
 
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
     if args.weights:
-        model, ck = load_model(args.weights)
+        model, ck = load_model(args.weights, averaged=not args.raw_weights)
         s = settings_for_checkpoint(ck, **values)
     else:
         torch.manual_seed(0)
@@ -123,6 +125,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
+    res["averaged"] = bool(args.weights and not args.raw_weights and ck.get("ema") is not None)
     res["dataset"] = args.dataset
     if args.dataset == "synthetic":
         res["split"], res["first_seed"] = args.split, seed0
@@ -158,7 +161,7 @@ def cmd_confidence(args: argparse.Namespace) -> int:
 
     values = dict(clips=1, iters=args.iters, fm_mode="learned")
     if args.weights:
-        model, ck = load_model(args.weights)
+        model, ck = load_model(args.weights, averaged=not args.raw_weights)
         s = settings_for_checkpoint(ck, **values)
     else:
         torch.manual_seed(0)
@@ -369,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     c.add_argument("--edge-radius", type=int, default=None,
                    help="clip graph: edges between frames at most this far apart (default: as trained)")
+    c.add_argument("--raw-weights", action="store_true",
+                   help="run the checkpoint's raw weights, not its weight average (when it has one)")
     c.add_argument("--split", choices=["held-out", "validation"], default="held-out",
                    help="synthetic seeds: held-out (from 10,000,000: report these) or validation (from "
                         "5,000,000: for choosing between checkpoints); neither is ever trained on")
@@ -384,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--weights", default=None)
     v.add_argument("--iters", type=int, default=15)
     v.add_argument("--out", required=True, help="folder for maps.png, curve.png, summary.json")
+    v.add_argument("--raw-weights", action="store_true",
+                   help="run the checkpoint's raw weights, not its weight average (when it has one)")
     v.set_defaults(func=cmd_confidence)
 
     t = sub.add_parser("train", help="train the DVI network (stage 0 warm-up, 1, 2 or 3), resumable")
@@ -398,12 +405,17 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=None, help="first training world seed")
     t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (the config's by default)")
+    t.add_argument("--ema-decay", type=float, default=None,
+                   help="decay of the weight average kept beside the raw weights (0: none; the config's by default)")
     t.add_argument("--state-noise", type=float, default=None,
                    help="stages 1-2: probability of a random kick to the solver state per iteration (0: off)")
     t.add_argument("--device", default=None, help="auto (CUDA when present, the default), cpu or cuda[:k]")
     t.add_argument("--data", default=None,
                    help="'synthetic' (default: our generator) or a dataset folder with ground-truth poses and "
                         "depth (TartanAir, TUM RGB-D, our ASL output), or a folder of such folders")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a train: option of the config, e.g. --set validate_every=250 --set "
+                        "losses.target_flow=3 (repeatable; applied before the options above)")
     t.add_argument("--no-plot", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)

@@ -249,16 +249,18 @@ def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
 
     from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
 
-    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1)
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1, ema_decay=0.5)
     torch.manual_seed(0)
     Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
     out = {}
-    for split in ("held-out", "validation"):
+    for split, extra in (("held-out", []), ("validation", []), ("raw", ["--raw-weights"])):
         r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "eval-clips", "synthetic", "--weights",
-                            str(tmp_path / "run" / "last.pt"), "--clips", "2", "--iters", "1", "--split", split,
-                            "--json"], capture_output=True, text=True, timeout=300)
+                            str(tmp_path / "run" / "last.pt"), "--clips", "2", "--iters", "1", "--split",
+                            "held-out" if split == "raw" else split, "--json", *extra],
+                           capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         out[split] = json.loads(r.stdout)
+    assert out["held-out"]["averaged"] and not out["raw"]["averaged"]
     assert out["held-out"]["first_seed"] == HELD_OUT_SEED_START
     assert out["validation"]["first_seed"] == VALIDATION_SEED_START
     assert out["held-out"]["pose_err_init"] != out["validation"]["pose_err_init"]  # other worlds

@@ -10,6 +10,7 @@ the ground-truth first velocity, IMU factor weighted by the learned w^u).
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import logging
@@ -23,6 +24,7 @@ from tqdm import tqdm
 
 from ..clip_solver import resolve_net_dtype, run_clip
 from ..device import resolve_device
+from ..evaluate_clips import ClipEvalSettings
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.model import DVINet
 from ..net.update import upgrade_state_dict
@@ -31,6 +33,8 @@ from .distributed import ClipForward, all_finite, init_from_env
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 from .state_noise import StateKicks
+from .validation import Validator
+from .weight_average import EMA_KEY, WeightAverage, checkpoint_weights
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +70,10 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda[:k]
     autocast: str = "off"  # off | bf16 | auto: the network's layers in bfloat16 (frontend.clip_solver.NET_DTYPES)
     state_noise: float = 0.0  # stages 1-2: probability of a state kick per iteration (see .state_noise)
+    ema_decay: float = 0.0  # > 0: keep an exponential moving average of the weights (see .weight_average)
+    validate_every: int = 0  # > 0: validate every this many steps, keeping best.pt (see .validation)
+    validate_clips: int = 48
+    validate_data: str = "synthetic"  # validation clips: synthetic validation seeds or a dataset folder
     data: str = "synthetic"  # or a dataset folder with poses and depth (TartanAir, TUM RGB-D, ...), or a folder of them
     losses: LossWeights = field(default_factory=LossWeights)
 
@@ -87,8 +95,15 @@ def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfi
     data = dict(section or {})
     data.update({k: v for k, v in overrides.items() if v is not None})
     if "losses" in data and isinstance(data["losses"], dict):
+        known_losses = {f.name for f in fields(LossWeights)}
+        if set(data["losses"]) - known_losses:
+            raise ValueError(f"unknown loss term(s) {sorted(set(data['losses']) - known_losses)}; known: "
+                             f"{sorted(known_losses)}")
         data["losses"] = LossWeights(**data["losses"])
     known = {f.name for f in fields(TrainConfig)}
+    for f in fields(TrainConfig):  # YAML 1.1 turned ``autocast: off`` into False: give the word back
+        if f.type == "str" and isinstance(data.get(f.name), bool):
+            data[f.name] = "on" if data[f.name] else "off"
     unknown = set(data) - known
     if unknown:
         raise ValueError(f"unknown training option(s) {sorted(unknown)}; known: {sorted(known)}")
@@ -111,7 +126,7 @@ def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
 
 def save_checkpoint(path: Path, model, opt, sched, step: int, net_cfg: NetConfig, train_cfg: TrainConfig,
                     extra: dict | None = None) -> None:
-    """Atomically write a resumable checkpoint."""
+    """Atomically write a resumable checkpoint (``extra``: more entries, e.g. the weight average)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict() if opt else None,
@@ -134,11 +149,12 @@ def pad_optimizer_state(opt: torch.optim.Optimizer) -> None:
                     opt.state[p][name] = torch.cat([v, pad], 1)
 
 
-def load_model(path: str | Path, map_location="cpu") -> tuple[DVINet, dict]:
-    """Model (eval mode) and the raw checkpoint dict."""
+def load_model(path: str | Path, map_location="cpu", averaged: bool = True) -> tuple[DVINet, dict]:
+    """Model (eval mode) and the raw checkpoint dict. The model holds the checkpoint's weight average when
+    it has one and ``averaged``, else its raw weights."""
     ck = torch.load(path, map_location=map_location, weights_only=False)
     model = DVINet(net_config_from(ck["net_config"]))
-    model.load_state_dict(upgrade_state_dict(ck["model"]))
+    model.load_state_dict(upgrade_state_dict(checkpoint_weights(ck, averaged)))
     model.eval()
     return model, ck
 
@@ -181,7 +197,7 @@ class Trainer:
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
-            self.model.load_state_dict(upgrade_state_dict(prev["model"]))
+            self.model.load_state_dict(upgrade_state_dict(checkpoint_weights(prev)))
         self.model.to(self.device)
         params = set_trainable(self.model, train_cfg.stage)
         self.dist = init_from_env(self.device)
@@ -205,6 +221,14 @@ class Trainer:
             torch.set_rng_state(ck["torch_rng"])
             self._truncate_log(self.step)
             log.info("resumed %s at step %d", ck_path, self.step)
+        # after the resume: a run that had no average yet starts it from its current weights
+        self.ema = WeightAverage(self.model, train_cfg.ema_decay) if train_cfg.ema_decay > 0 else None
+        if self.ema is not None and ck_path.is_file() and ck.get(EMA_KEY) is not None:
+            self.ema.load_state_dict(upgrade_state_dict(ck[EMA_KEY]))
+        self.validator = None
+        if train_cfg.validate_every > 0 and self.dist.is_main:
+            self.validator = Validator(self.out, self.validation_settings(), train_cfg.validate_data)
+            self.validator.truncate(self.step)
 
     def _set_step_lr(self) -> None:
         self.sched.last_epoch = self.step
@@ -227,6 +251,26 @@ class Trainer:
                 wr.writeheader()
                 wr.writerows(kept)
             log.info("log.csv: dropped %d row(s) after the checkpoint step %d", len(rows) - len(kept), step)
+
+    def validation_settings(self) -> ClipEvalSettings:
+        """Clip evaluation as trained: size, graph, iterations, fixed poses and factors of this stage."""
+        c = self.cfg
+        return ClipEvalSettings(clips=c.validate_clips, frames=c.frames, iters=c.iters, width=c.width,
+                                height=c.height, edge_radius=c.edge_radius, n_fixed=c.n_fixed,
+                                fm_mode="off" if c.stage in (0, 1) else "learned",
+                                imu_mode="learned" if c.stage == 3 else "off")
+
+    def _validate(self) -> dict:
+        """Validate the weights being trained (their average when kept) at this step; see :class:`Validator`."""
+        probe = copy.deepcopy(self.model)  # a copy, not a new network: building one would draw from the RNG
+        state = self.ema.state_dict() if self.ema is not None else self.model.state_dict()
+        row = self.validator.check(probe, state, self.step, self.ema is not None, self.out / "last.pt", self.device)
+        log.info("step %d validation: pose error %.4f m mean, %.4f median%s", self.step, row["pose_err_final"],
+                 row["pose_err_final_median"], " (best so far: best.pt)" if row["best"] else "")
+        return row
+
+    def _validation_due(self) -> bool:
+        return self.validator is not None and self.step > 0 and self.step % self.cfg.validate_every == 0
 
     def fm_mode(self) -> str:
         return "off" if self.cfg.stage == 1 else "learned"
@@ -281,11 +325,15 @@ class Trainer:
         torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
         self.opt.step()
         self.sched.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
         return {"loss": float(loss.detach()), **metrics}
 
     def _save(self) -> None:
         if self.dist.is_main:  # every rank holds the same weights; one writes them
-            save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step, self.net_cfg, self.cfg)
+            extra = {EMA_KEY: self.ema.state_dict()} if self.ema is not None else None
+            save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step, self.net_cfg, self.cfg,
+                            extra)
 
     def _time_is_up(self, t_start: float, max_seconds: float | None) -> bool:
         """Whether to stop for ``max_seconds``; decided by rank 0 for every rank (they must stop together)."""
@@ -310,6 +358,8 @@ class Trainer:
                                                               "world_size": self.dist.world}, indent=2))
         new = not log_path.is_file()
         t_start = time.time()
+        if self._validation_due() and not any(int(r["step"]) == self.step for r in self.validator.rows()):
+            self._validate()  # the run stopped between this step's checkpoint and its validation
         with open(log_path if main else os.devnull, "a", newline="") as fh:
             wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
             if new and main:
@@ -330,8 +380,11 @@ class Trainer:
                 bar.update(1)
                 bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m.get('trans_err', float('nan')):.3f}",
                                 epe=f"{m['target_epe']:.3f}")
-                if self.step % c.checkpoint_every == 0 or self.step == end:
+                due = self._validation_due()
+                if self.step % c.checkpoint_every == 0 or self.step == end or due:
                     self._save()
+                if due:
+                    self._validate()
                 if self._time_is_up(t_start, max_seconds):
                     self._save()
                     break
@@ -345,3 +398,26 @@ def load_config_file(path: str | Path | None) -> tuple[dict, dict]:
         return {}, {}
     data = load_yaml(path)
     return data.get("net", {}) or {}, data.get("train", {}) or {}
+
+
+def apply_overrides(section: dict, items: list[str]) -> dict:
+    """A copy of a config section with ``KEY=VALUE`` overrides (the CLI's ``--set``); dots reach into nested
+    sections (``losses.target_flow=3``); values are parsed as YAML scalars (``3``, ``0.5``, ``true``, ``a``)."""
+    import yaml
+
+    out = copy.deepcopy(section)
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--set wants KEY=VALUE, not {item!r}")
+        *parents, leaf = key.strip().split(".")
+        node = out
+        for name in parents:
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {item!r}: {name} is not a section")
+        value = yaml.safe_load(raw)
+        if isinstance(value, bool) and raw.strip().lower() not in ("true", "false"):
+            value = raw.strip()  # YAML 1.1 reads off/on/no/yes as booleans; ``autocast=off`` means the word
+        node[leaf] = value
+    return out
