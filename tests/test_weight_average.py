@@ -104,3 +104,13 @@ def test_config_overrides_reach_nested_options_and_reject_unknown_ones():
         train_config_from(apply_overrides(base, ["losses.target_flw=3"]))
     with pytest.raises(ValueError, match="unknown training option"):
         train_config_from(apply_overrides(base, ["validate_evry=3"]))
+
+
+def test_a_resume_keeps_the_runs_loss_weights(tmp_path):
+    from frontend.train.losses import LossWeights
+
+    torch.manual_seed(0)
+    Trainer(tmp_path / "r", TrainConfig(**RUN, losses=LossWeights(target_flow=3.0)), TINY).run(max_steps=1,
+                                                                                               progress=False)
+    t = Trainer(tmp_path / "r", TrainConfig(**RUN), TINY)  # resumed without the override
+    assert t.cfg.losses.target_flow == 3.0

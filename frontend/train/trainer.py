@@ -183,6 +183,11 @@ class Trainer:
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
                     setattr(train_cfg, key, saved[key])
+            if "losses" in saved and saved["losses"] != asdict(train_cfg.losses):
+                # the loss weights are part of what the run optimises: a resume keeps them
+                log.warning("resume: keeping the run's loss weights %s (asked for %s)", saved["losses"],
+                            asdict(train_cfg.losses))
+                train_cfg.losses = LossWeights(**saved["losses"])
         elif train_cfg.stage > 1 and not train_cfg.init_from:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
         self.net_cfg = net_cfg
