@@ -115,13 +115,14 @@ def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> li
 
 
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
-    """Mean (and median) pose / flow errors before and after ``s.iters`` iterations, and each clip's under
-    ``per_clip``; flow EPE in full-res pixels (means are sensitive to a single diverging clip)."""
+    """Mean (and median) pose / flow errors before and after ``s.iters`` iterations, the pose error after each
+    iteration (``pose_err_per_iter``), and each clip's under ``per_clip``; flow EPE in full-res pixels (means
+    are sensitive to a single diverging clip)."""
     from .device import resolve_device
 
     dev = resolve_device(device)
     model = model.to(dev)
-    pe0, pe1, fe0, fe1 = [], [], [], []
+    pe0, pe1, fe0, fe1, curves = [], [], [], [], []
     with torch.no_grad():
         for c in clips:
             c = c.to(dev)
@@ -130,6 +131,7 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
             last = res.states[-1]
             pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)))
             pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.fixed_poses)))
+            curves.append([float(free_pose_translation_error(st.G, c.G_gt, s.fixed_poses)) for st in res.states])
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
@@ -137,7 +139,10 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
                 fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
     out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "imu_mode": s.imu_mode,
            "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
-           "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1))}
+           "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1)),
+           # the loop's convergence: mean / median over clips after each iteration
+           "pose_err_per_iter": np.mean(curves, 0).round(5).tolist(),
+           "pose_err_per_iter_median": np.median(curves, 0).round(5).tolist()}
     per_clip = [{"pose_err_init": a, "pose_err_final": b} for a, b in zip(pe0, pe1)]
     if fe0:
         out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1)),

@@ -36,7 +36,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     net_d, train_d = load_config_file(args.config)
     cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
-                             autocast=args.autocast)
+                             autocast=args.autocast, validate_every=0)  # the step alone, no validation clips
     times = []
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(tmp, cfg, net_config_from(net_d))

@@ -135,6 +135,8 @@ def test_eval_clips_reports_errors_for_each_mode():
         assert out["clips"] == 1 and out["pose_err_init"] > 0 and np.isfinite(out["pose_err_final"])
         assert out["flow_epe_init"] > 0 and np.isfinite(out["flow_epe_final"])
         assert len(out["per_clip"]) == 1 and out["per_clip"][0]["pose_err_final"] == out["pose_err_final"]
+        assert len(out["pose_err_per_iter"]) == 2
+        assert out["pose_err_per_iter"][-1] == pytest.approx(out["pose_err_final"], abs=1e-5)
 
 
 def test_device_selection_and_clip_placement():
