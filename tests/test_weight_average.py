@@ -14,7 +14,7 @@ RUN = dict(stage=1, steps=3, width=64, height=48, frames=3, iters=2, edge_radius
 
 def test_update_is_the_exponential_average():
     net = torch.nn.Linear(3, 2)
-    avg = WeightAverage(net, 0.75)
+    avg = WeightAverage(net, 0.75, updates=100)  # past the warm-up: the plain decay
     w0 = net.weight.detach().clone()
     with torch.no_grad():
         net.weight.add_(4.0)
@@ -27,6 +27,21 @@ def test_update_is_the_exponential_average():
             WeightAverage(net, bad)
     with pytest.raises(ValueError, match="does not fit"):
         avg.load_state_dict({"weight": w0})
+
+
+def test_a_young_average_follows_the_weights():
+    net = torch.nn.Linear(3, 2)
+    avg = WeightAverage(net, 0.999)
+    assert avg.current_decay() == pytest.approx(0.1)  # (1 + 0) / (10 + 0)
+    w0 = net.weight.detach().clone()
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    for _ in range(100):
+        avg.update(net)
+    assert avg.updates == 100 and avg.current_decay() == pytest.approx(101 / 110)
+    assert torch.allclose(avg.state_dict()["weight"], w0 + 1.0, atol=1e-6)  # the start is forgotten
+    avg.load_state_dict(avg.state_dict())  # an average saved without its count: at the full decay
+    assert avg.current_decay() == 0.999
 
 
 def test_average_resumes_exactly_and_is_what_inference_loads(tmp_path):

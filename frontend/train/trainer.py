@@ -34,7 +34,7 @@ from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 from .state_noise import StateKicks
 from .validation import Validator
-from .weight_average import EMA_KEY, WeightAverage, checkpoint_weights
+from .weight_average import EMA_KEY, EMA_UPDATES_KEY, WeightAverage, checkpoint_weights
 
 log = logging.getLogger(__name__)
 
@@ -229,7 +229,7 @@ class Trainer:
         # after the resume: a run that had no average yet starts it from its current weights
         self.ema = WeightAverage(self.model, train_cfg.ema_decay) if train_cfg.ema_decay > 0 else None
         if self.ema is not None and ck_path.is_file() and ck.get(EMA_KEY) is not None:
-            self.ema.load_state_dict(upgrade_state_dict(ck[EMA_KEY]))
+            self.ema.load_state_dict(upgrade_state_dict(ck[EMA_KEY]), ck.get(EMA_UPDATES_KEY))
         self.validator = None
         if train_cfg.validate_every > 0 and self.dist.is_main:
             self.validator = Validator(self.out, self.validation_settings(), train_cfg.validate_data)
@@ -336,7 +336,8 @@ class Trainer:
 
     def _save(self) -> None:
         if self.dist.is_main:  # every rank holds the same weights; one writes them
-            extra = {EMA_KEY: self.ema.state_dict()} if self.ema is not None else None
+            extra = ({EMA_KEY: self.ema.state_dict(), EMA_UPDATES_KEY: self.ema.updates} if self.ema is not None
+                     else None)
             save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step, self.net_cfg, self.cfg,
                             extra)
 

@@ -15,30 +15,45 @@ import torch
 EMA_KEY = "ema"
 
 
-class WeightAverage:
-    """Shadow copy of a model's floating-point state (parameters and buffers), ``decay`` in (0, 1)."""
+EMA_UPDATES_KEY = "ema_updates"
+WARMUP_STEPS = 10  # the decay ramps as (1 + n) / (WARMUP_STEPS + n) up to ``decay``
 
-    def __init__(self, model: torch.nn.Module, decay: float):
+
+class WeightAverage:
+    """Shadow copy of a model's floating-point state (parameters and buffers), ``decay`` in (0, 1).
+
+    The n-th update uses min(decay, (1 + n) / (10 + n)): a short run (a few hundred steps of stage 2 or 3)
+    then averages its recent weights instead of staying near the weights it started from, which at 0.999
+    would still hold 60 % of the average after 500 steps."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, updates: int = 0):
         if not 0.0 < decay < 1.0:
             raise ValueError(f"ema_decay must lie in (0, 1) (0 turns it off), not {decay}")
         self.decay = decay
+        self.updates = updates
         self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    def current_decay(self) -> float:
+        return min(self.decay, (1.0 + self.updates) / (WARMUP_STEPS + self.updates))
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
-        """shadow <- decay * shadow + (1 - decay) * weights (integer buffers are copied)."""
+        """shadow <- d * shadow + (1 - d) * weights with d = :meth:`current_decay` (integer buffers copied)."""
+        d = self.current_decay()
         for k, v in model.state_dict().items():
             s = self.shadow[k]
             if s.is_floating_point():
-                s.lerp_(v.detach(), 1.0 - self.decay)
+                s.lerp_(v.detach(), 1.0 - d)
             else:
                 s.copy_(v)
+        self.updates += 1
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return self.shadow
 
-    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore a saved average; it must cover the same entries as the model."""
+    def load_state_dict(self, state: dict[str, torch.Tensor], updates: int | None = None) -> None:
+        """Restore a saved average (it must cover the same entries as the model) and its update count.
+        ``updates`` None (an average saved before the count was kept): past the warm-up, at ``decay``."""
         missing = set(self.shadow) - set(state)
         extra = set(state) - set(self.shadow)
         if missing or extra:
@@ -48,6 +63,7 @@ class WeightAverage:
             if v.shape != self.shadow[k].shape:
                 raise ValueError(f"weight average {k}: shape {tuple(v.shape)}, model {tuple(self.shadow[k].shape)}")
             self.shadow[k].copy_(v)
+        self.updates = updates if updates is not None else 1 << 30
 
 
 def checkpoint_weights(ck: dict, averaged: bool = True) -> dict[str, torch.Tensor]:
