@@ -101,6 +101,9 @@ def test_validation_logs_each_check_and_keeps_the_best_checkpoint(tmp_path):
     Trainer(tmp_path / "b", TrainConfig(**cfg), TINY).run(max_steps=2, progress=False)
     Trainer(tmp_path / "b", TrainConfig(**cfg), TINY).run(progress=False)
     assert (tmp_path / "b" / "val.csv").read_text() == (tmp_path / "a" / "val.csv").read_text()
+    rng = torch.get_rng_state()
+    a._validate()
+    assert torch.equal(rng, torch.get_rng_state())  # validating leaves the training's random stream alone
 
 
 def test_config_overrides_reach_nested_options_and_reject_unknown_ones():

@@ -62,12 +62,11 @@ class Validator:
             wr.writerows(rows)
         os.replace(tmp, self.path)
 
-    def check(self, model: DVINet, state: dict[str, torch.Tensor], step: int, averaged: bool,
+    def check(self, probe: DVINet, state: dict[str, torch.Tensor], step: int, averaged: bool,
               checkpoint: Path, device: torch.device) -> dict:
-        """Validate ``state`` (weights of ``model``'s architecture) at ``step``: append to ``val.csv``; when
-        it is the best so far, copy ``checkpoint`` (already written for this step) to ``best.pt``.
-        Returns the row, with ``best`` True/False."""
-        probe = DVINet(model.cfg).to(device)
+        """Validate ``state`` at ``step``, loaded into ``probe`` (a network the caller gives up, on ``device``):
+        append to ``val.csv``; when it is the best so far, copy ``checkpoint`` (already written for this step)
+        to ``best.pt``. Returns the row, with ``best`` True/False."""
         probe.load_state_dict(state)
         probe.eval()
         res = evaluate_clips(probe, self.clips, self.settings, device=str(device))
