@@ -351,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, default=30.0)
     d.add_argument("--motion", choices=["slow", "fast"], default="slow")
     d.add_argument("--system", choices=["classic", "dvi"], default="classic")
-    d.add_argument("--weights", default=None, help="dvi: network checkpoint (e.g. checkpoints/stage1/last.pt)")
+    d.add_argument("--weights", default=None, help="dvi: network checkpoint (e.g. checkpoints/stage3/last.pt, every head trained)")
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
