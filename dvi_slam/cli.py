@@ -110,6 +110,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     from frontend.net.model import DVINet
     from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
     from frontend.train.trainer import load_model
+    from frontend.train.weight_average import EMA_KEY
 
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
     if args.weights:
@@ -125,7 +126,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
-    res["averaged"] = bool(args.weights and not args.raw_weights and ck.get("ema") is not None)
+    res["averaged"] = bool(args.weights and not args.raw_weights and ck.get(EMA_KEY) is not None)
     res["dataset"] = args.dataset
     if args.dataset == "synthetic":
         res["split"], res["first_seed"] = args.split, seed0
@@ -351,7 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, default=30.0)
     d.add_argument("--motion", choices=["slow", "fast"], default="slow")
     d.add_argument("--system", choices=["classic", "dvi"], default="classic")
-    d.add_argument("--weights", default=None, help="dvi: network checkpoint (e.g. checkpoints/stage3/last.pt, every head trained)")
+    d.add_argument("--weights", default=None,
+                   help="dvi: network checkpoint (e.g. checkpoints/stage3/last.pt, every head trained)")
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
