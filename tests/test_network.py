@@ -69,23 +69,16 @@ def test_training_steps_reduce_loss_on_a_fixed_clip():
     assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
 
 
-def test_resume_is_exact(tmp_path):
+def test_resume_is_exact(tmp_path, whole_and_resumed):
     cfg = dict(stage=1, steps=3, width=64, height=48, frames=3, iters=2, edge_radius=1, checkpoint_every=1)
-    torch.manual_seed(0)
-    a = Trainer(tmp_path / "a", TrainConfig(**cfg), TINY)
-    a.run(progress=False)
-    torch.manual_seed(0)
-    b = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
-    b.run(max_steps=2, progress=False)
-    b2 = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)  # resumes from last.pt
-    assert b2.step == 2
-    b2.run(progress=False)
+    a, b2, resumed_at = whole_and_resumed(cfg, 2)
+    assert resumed_at == 2  # resumed from last.pt
     for (na, pa), (nb, pb) in zip(a.model.state_dict().items(), b2.model.state_dict().items()):
         assert torch.equal(pa, pb), na
-    assert (tmp_path / "b" / "log.csv").read_text().count("\n") == 4  # header + 3 steps
+    assert (tmp_path / "resumed" / "log.csv").read_text().count("\n") == 4  # header + 3 steps
     # a stage mismatch in the same folder is refused
     with pytest.raises(ValueError, match="stage-1 run"):
-        Trainer(tmp_path / "b", TrainConfig(**{**cfg, "stage": 2, "init_from": "x"}), TINY)
+        Trainer(tmp_path / "resumed", TrainConfig(**{**cfg, "stage": 2, "init_from": "x"}), TINY)
 
 
 def test_onnx_matches_torch(tmp_path):

@@ -69,17 +69,10 @@ def test_run_clip_applies_the_hook_at_the_start_of_each_iteration():
     assert err(hooked.states[0].G) < err(plain.states[0].G)
 
 
-def test_training_with_kicks_resumes_exactly_and_differs_from_without(tmp_path):
+def test_training_with_kicks_resumes_exactly_and_differs_from_without(tmp_path, whole_and_resumed):
     cfg = dict(stage=1, steps=2, width=64, height=48, frames=3, iters=6, edge_radius=1, checkpoint_every=1,
                state_noise=1.0)
-    torch.manual_seed(0)
-    a = Trainer(tmp_path / "a", TrainConfig(**cfg), TINY)
-    a.run(progress=False)
-    torch.manual_seed(0)
-    b = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
-    b.run(max_steps=1, progress=False)
-    b2 = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
-    b2.run(progress=False)
+    a, b2, _ = whole_and_resumed(cfg, 1)
     for (na, pa), (_, pb) in zip(a.model.state_dict().items(), b2.model.state_dict().items()):
         assert torch.equal(pa, pb), na
     torch.manual_seed(0)

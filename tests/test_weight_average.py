@@ -44,16 +44,8 @@ def test_a_young_average_follows_the_weights():
     assert avg.current_decay() == 0.999
 
 
-def test_average_resumes_exactly_and_is_what_inference_loads(tmp_path):
-    cfg = dict(RUN, ema_decay=0.5)
-    torch.manual_seed(0)
-    a = Trainer(tmp_path / "a", TrainConfig(**cfg), TINY)
-    a.run(progress=False)
-    torch.manual_seed(0)
-    b = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
-    b.run(max_steps=2, progress=False)
-    b2 = Trainer(tmp_path / "b", TrainConfig(**cfg), TINY)
-    b2.run(progress=False)
+def test_average_resumes_exactly_and_is_what_inference_loads(tmp_path, whole_and_resumed):
+    a, b2, _ = whole_and_resumed(dict(RUN, ema_decay=0.5), 2)
     ea, eb = a.ema.state_dict(), b2.ema.state_dict()
     for k in ea:
         assert torch.equal(ea[k], eb[k]), k
@@ -61,15 +53,15 @@ def test_average_resumes_exactly_and_is_what_inference_loads(tmp_path):
     moved = [k for k in raw if raw[k].is_floating_point() and not torch.equal(raw[k], ea[k])]
     assert moved, "after three steps the average differs from the raw weights"
 
-    ck = torch.load(tmp_path / "a" / "last.pt", weights_only=False)
+    ck = torch.load(tmp_path / "whole" / "last.pt", weights_only=False)
     assert EMA_KEY in ck
-    model, _ = load_model(tmp_path / "a" / "last.pt")
-    raw_model, _ = load_model(tmp_path / "a" / "last.pt", averaged=False)
+    model, _ = load_model(tmp_path / "whole" / "last.pt")
+    raw_model, _ = load_model(tmp_path / "whole" / "last.pt", averaged=False)
     k = moved[0]
     assert torch.equal(model.state_dict()[k], ea[k])
     assert torch.equal(raw_model.state_dict()[k], raw[k])
     # the next stage starts from the average
-    s2 = Trainer(tmp_path / "s2", TrainConfig(**{**RUN, "stage": 2, "init_from": str(tmp_path / "a" / "last.pt")}),
+    s2 = Trainer(tmp_path / "s2", TrainConfig(**{**RUN, "stage": 2, "init_from": str(tmp_path / "whole" / "last.pt")}),
                  TINY)
     assert torch.equal(s2.model.state_dict()[k], ea[k])
 
@@ -84,23 +76,17 @@ def test_a_run_without_average_starts_one_from_its_weights(tmp_path):
         assert torch.equal(t.ema.state_dict()[k], v), k
 
 
-def test_validation_logs_each_check_and_keeps_the_best_checkpoint(tmp_path):
+def test_validation_logs_each_check_and_keeps_the_best_checkpoint(tmp_path, whole_and_resumed):
     import csv
 
-    cfg = dict(RUN, ema_decay=0.5, validate_every=1, validate_clips=2)
-    torch.manual_seed(0)
-    a = Trainer(tmp_path / "a", TrainConfig(**cfg), TINY)
-    a.run(progress=False)
-    rows = list(csv.DictReader(open(tmp_path / "a" / "val.csv")))
+    # interrupted and resumed: the same checks, the same numbers (asserted below)
+    a, _, _ = whole_and_resumed(dict(RUN, ema_decay=0.5, validate_every=1, validate_clips=2), 2)
+    rows = list(csv.DictReader(open(tmp_path / "whole" / "val.csv")))
     assert [int(r["step"]) for r in rows] == [1, 2, 3] and all(r["averaged"] == "1" for r in rows)
     errs = [float(r["pose_err_final"]) for r in rows]
-    best = torch.load(tmp_path / "a" / "best.pt", weights_only=False)
+    best = torch.load(tmp_path / "whole" / "best.pt", weights_only=False)
     assert best["step"] == int(rows[errs.index(min(errs))]["step"])
-    # interrupted and resumed: the same checks, the same numbers
-    torch.manual_seed(0)
-    Trainer(tmp_path / "b", TrainConfig(**cfg), TINY).run(max_steps=2, progress=False)
-    Trainer(tmp_path / "b", TrainConfig(**cfg), TINY).run(progress=False)
-    assert (tmp_path / "b" / "val.csv").read_text() == (tmp_path / "a" / "val.csv").read_text()
+    assert (tmp_path / "resumed" / "val.csv").read_text() == (tmp_path / "whole" / "val.csv").read_text()
     rng = torch.get_rng_state()
     a._validate()
     assert torch.equal(rng, torch.get_rng_state())  # validating leaves the training's random stream alone
