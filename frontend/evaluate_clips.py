@@ -130,8 +130,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
                            fm_mode=s.fm_mode, fm_base=s.fm_base, imu=c.imu, imu_mode=s.imu_mode, vel0=c.vel0)
             last = res.states[-1]
             pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)))
-            pe1.append(float(free_pose_translation_error(last.G, c.G_gt, s.fixed_poses)))
             curves.append([float(free_pose_translation_error(st.G, c.G_gt, s.fixed_poses)) for st in res.states])
+            pe1.append(curves[-1][-1])
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put

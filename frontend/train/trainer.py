@@ -33,6 +33,7 @@ from .distributed import ClipForward, all_finite, init_from_env
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 from .state_noise import StateKicks
+from .step_log import truncate_rows
 from .validation import Validator
 from .weight_average import EMA_KEY, EMA_UPDATES_KEY, WeightAverage, checkpoint_weights
 
@@ -241,29 +242,18 @@ class Trainer:
             g["lr"] = base * lr_factor(self.step, self.cfg.steps)
 
     def _truncate_log(self, step: int) -> None:
-        """Drop log rows of steps after the checkpoint (they are re-run after a crash or kill)."""
-        path = self.out / "log.csv"
-        if not path.is_file():
-            return
-        with open(path) as fh:
-            reader = csv.DictReader(fh)
-            rows = list(reader)
-            header = tuple(reader.fieldnames or ())
-        kept = [r for r in rows if int(r["step"]) <= step]
-        if len(kept) != len(rows) or header != self.LOG_FIELDS:  # also upgrades an older log's columns
-            with open(path, "w", newline="") as fh:
-                wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
-                wr.writeheader()
-                wr.writerows(kept)
-            log.info("log.csv: dropped %d row(s) after the checkpoint step %d", len(rows) - len(kept), step)
+        """Drop log rows of steps after the checkpoint (they are re-run after a crash or kill); this also
+        upgrades an older log's columns."""
+        dropped = truncate_rows(self.out / "log.csv", step, self.LOG_FIELDS)
+        if dropped:
+            log.info("log.csv: dropped %d row(s) after the checkpoint step %d", dropped, step)
 
     def validation_settings(self) -> ClipEvalSettings:
         """Clip evaluation as trained: size, graph, iterations, fixed poses and factors of this stage."""
         c = self.cfg
         return ClipEvalSettings(clips=c.validate_clips, frames=c.frames, iters=c.iters, width=c.width,
                                 height=c.height, edge_radius=c.edge_radius, n_fixed=c.n_fixed,
-                                fm_mode="off" if c.stage in (0, 1) else "learned",
-                                imu_mode="learned" if c.stage == 3 else "off")
+                                fm_mode=self.fm_mode(), imu_mode=self.imu_mode())
 
     def _validate(self) -> dict:
         """Validate the weights being trained (their average when kept) at this step; see :class:`Validator`."""
@@ -278,7 +268,12 @@ class Trainer:
         return self.validator is not None and self.step > 0 and self.step % self.cfg.validate_every == 0
 
     def fm_mode(self) -> str:
-        return "off" if self.cfg.stage == 1 else "learned"
+        """The feature-metric factor of this stage: learned from stage 2 on (stage 0 runs no solver)."""
+        return "off" if self.cfg.stage in (0, 1) else "learned"
+
+    def imu_mode(self) -> str:
+        """The IMU factor of this stage: learned w^u in stage 3 only."""
+        return "learned" if self.cfg.stage == 3 else "off"
 
     def clip_seed(self) -> int:
         """World seed of this rank's clip at the current step."""
@@ -301,7 +296,7 @@ class Trainer:
             kicks = StateKicks(c.state_noise, self.n_fixed(), c.iters, gen)
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
-                       imu_mode="learned" if c.stage == 3 else "off", vel0=clip.vel0,
+                       imu_mode=self.imu_mode(), vel0=clip.vel0,
                        net_dtype=self.net_dtype, perturb=kicks)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:

@@ -10,7 +10,6 @@ The average weights are validated when the run keeps them (``ema_decay``).
 
 from __future__ import annotations
 
-import csv
 import os
 import shutil
 from pathlib import Path
@@ -20,6 +19,7 @@ import torch
 from ..evaluate_clips import ClipEvalSettings, dataset_clips, evaluate_clips, synthetic_clips
 from ..net.model import DVINet
 from .data import VALIDATION_SEED_START
+from .step_log import read_rows, truncate_rows, write_rows
 
 VAL_FIELDS = ("step", "pose_err_init", "pose_err_final", "pose_err_final_median", "flow_epe_final", "averaged")
 
@@ -38,29 +38,11 @@ class Validator:
         self.path = self.out / "val.csv"
 
     def rows(self) -> list[dict]:
-        if not self.path.is_file():
-            return []
-        with open(self.path) as fh:
-            return list(csv.DictReader(fh))
+        return read_rows(self.path)[0]
 
     def truncate(self, step: int) -> None:
         """Drop rows after ``step`` (a resumed run re-validates them)."""
-        rows = self.rows()
-        kept = [r for r in rows if int(r["step"]) <= step]
-        if len(kept) != len(rows):
-            self._write(kept)
-
-    def best(self) -> float:
-        """Lowest mean pose error logged so far (inf if none)."""
-        return min((float(r["pose_err_final"]) for r in self.rows()), default=float("inf"))
-
-    def _write(self, rows: list[dict]) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w", newline="") as fh:
-            wr = csv.DictWriter(fh, fieldnames=VAL_FIELDS, extrasaction="ignore")
-            wr.writeheader()
-            wr.writerows(rows)
-        os.replace(tmp, self.path)
+        truncate_rows(self.path, step, VAL_FIELDS)
 
     def check(self, probe: DVINet, state: dict[str, torch.Tensor], step: int, averaged: bool,
               checkpoint: Path, device: torch.device) -> dict:
@@ -74,8 +56,9 @@ class Validator:
                "pose_err_final": round(res["pose_err_final"], 5),
                "pose_err_final_median": round(res["pose_err_final_median"], 5),
                "flow_epe_final": round(res.get("flow_epe_final", float("nan")), 4), "averaged": int(averaged)}
-        is_best = res["pose_err_final"] < self.best()
-        self._write(self.rows() + [row])
+        rows = self.rows()
+        is_best = res["pose_err_final"] < min((float(r["pose_err_final"]) for r in rows), default=float("inf"))
+        write_rows(self.path, rows + [row], VAL_FIELDS)
         if is_best:
             tmp = self.out / "best.tmp"
             shutil.copyfile(checkpoint, tmp)
