@@ -70,4 +70,4 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
         life.announce(FINISHED, handled, f"keyframes={len(keyframes)}")
     log.info("backend: %d frames handled, %d poses written, %d keyframes", handled, writer.count, len(keyframes))
     return {"frames": handled, "poses_written": writer.count, "keyframes": len(keyframes),
-            "initialised_by": backend.initialised_by}
+            "initialised_by": backend.initialised_by, "zero_motion_keyframes": backend.zero_motion_keyframes}

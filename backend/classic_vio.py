@@ -53,6 +53,7 @@ from .imu_buffer import ImuBuffer
 from .vi_init import InitialisationError, ViInitResult, align_visual_inertial, is_static, static_init
 from .visual_sfm import sfm_poses, stereo_scale
 from .window_solvers import Isam2Window, LmWindow, SolverOptions
+from .zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +79,8 @@ class ClassicVioConfig:
         static start (IMU and features at rest) initialises after this many; max_init_keyframes: the buffer
         slides beyond this. max_scale_rel_std: mono alignment accepted below this relative scale std.
         init_retry_every: after a failed attempt, retry every this many keyframes.
-        static_flow_px: median track motion over the buffer below which a static IMU window counts.
+        static_flow_px: median track motion over the buffer below which a static IMU window counts; the
+            same threshold between two keyframes gates the zero-motion update (``zero_motion``).
         prior_*: sigmas of the priors on the first state (rotation rad, position m, velocity m/s after
         alignment / static start, gyro bias rad/s, accel bias m/s^2).
         init_refine: batch VI-BA over the initial keyframes before they enter the window.
@@ -114,6 +116,7 @@ class ClassicVioConfig:
     reuse_observations: bool = True
     init_retry_every: int = 3
     gyro_bias_walk_scale: float = 5.0
+    zero_motion: ZeroMotionConfig = field(default_factory=ZeroMotionConfig)
     solver: SolverOptions = field(default_factory=SolverOptions)
 
 
@@ -141,6 +144,18 @@ class _Keyframe:
     k: int
     t: float
     frame_index: int
+    uv: dict[int, np.ndarray] = field(default_factory=dict)  # track id -> left-image pixel
+
+
+def median_track_motion(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
+    """Median pixel displacement of the tracks (id -> (2,) left-image pixel) seen in both ``a`` and ``b``; inf
+    when none is (the median: robust to the frontend's few gross outliers)."""
+    common = [i for i in a if i in b]
+    return float(np.median([np.linalg.norm(b[i] - a[i]) for i in common])) if common else np.inf
+
+
+def _left_tracks(payload: TrackedFeaturesPayload) -> dict[int, np.ndarray]:
+    return {int(i): uv for i, uv in zip(payload.track_ids, payload.uv_left)}
 
 
 class ClassicVioBackend:
@@ -195,6 +210,7 @@ class ClassicVioBackend:
         self._emitted = 0
         self._seq = 0
         self.initialised_by: str | None = None  # "static" or "alignment"
+        self.zero_motion_keyframes = 0  # keyframes that got a zero-motion update (backend.zero_motion)
         self._gyro_cache: dict[tuple[float, float], np.ndarray] = {}
         self._poses: dict[int, np.ndarray] = {}
 
@@ -317,17 +333,14 @@ class ClassicVioBackend:
         out = [(gtsam.NavState(est.atPose3(X(kf.k)), est.atVector(V(kf.k))), est.atConstantBias(B(kf.k)))
                for kf in self._keyframes]
         self._solver, self._keyframes, self._tracks = solver, [], {}
+        self.zero_motion_keyframes = 0  # the refinement's keyframes are added again below
         self._estimate, self._next_k, self._history = gtsam.Values(), 0, {}
         return out
 
     def _static_buffer(self, buf: list[TrackedFeaturesPayload]) -> bool:
         """Whether the buffered keyframes show a body at rest: near-zero feature motion and a static IMU."""
         times = np.array([p.t for p in buf])
-        first = {int(i): uv for i, uv in zip(buf[0].track_ids, buf[0].uv_left)}
-        last = {int(i): uv for i, uv in zip(buf[-1].track_ids, buf[-1].uv_left)}
-        common = [i for i in first if i in last]
-        # median: robust to the frontend's few gross outliers
-        flow = float(np.median([np.linalg.norm(last[i] - first[i]) for i in common])) if common else np.inf
+        flow = median_track_motion(_left_tracks(buf[0]), _left_tracks(buf[-1]))
         return flow < self.config.static_flow_px and is_static(self._imu.data(), times[0], times[-1], self.gravity)
 
     def pop_new_estimates(self) -> list[FrameEstimate]:
@@ -388,6 +401,12 @@ class ClassicVioBackend:
             pim = preintegrate(self._imu.data(), prev.t, payload.t, bias_prev, self._params)
             factors[self._handle()] = imu_factor(prev.k, k, pim)
             state, bias = init if init is not None else (propagate(self._state(prev.k), bias_prev, pim), bias_prev)
+            uv = _left_tracks(payload)
+            if is_still(cfg.zero_motion, self._imu.data(), prev.t, payload.t, median_track_motion(prev.uv, uv),
+                        cfg.static_flow_px, state.velocity(), self.gravity):
+                for f in zero_motion_factors(prev.k, k, cfg.zero_motion):
+                    factors[self._handle()] = f
+                self.zero_motion_keyframes += 1
         else:
             state, bias = init
             sig = np.r_[np.full(3, cfg.prior_rot_sigma), np.full(3, cfg.prior_pos_sigma)]
@@ -401,7 +420,7 @@ class ClassicVioBackend:
         values.insert(X(k), state.pose())
         values.insert(V(k), state.velocity())
         values.insert(B(k), bias)
-        self._keyframes.append(_Keyframe(k, payload.t, payload.frame_index))
+        self._keyframes.append(_Keyframe(k, payload.t, payload.frame_index, _left_tracks(payload)))
         work = gtsam.Values(self._estimate)
         work.insert(values)
         self._poses = {kf.k: work.atPose3(X(kf.k)).matrix() for kf in self._keyframes}

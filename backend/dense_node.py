@@ -76,5 +76,6 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
             write_tum(out / GLOBAL_FILE, glob)
         life.announce(FINISHED, handled)
     n_kf = 0 if keyframes is None else len(keyframes.t)
-    log.info("backend: %d packets handled, %d poses written, %d keyframes", handled, writer.count, n_kf)
+    log.info("backend: %d packets handled, %d poses written, %d keyframes (%d at rest)", handled, writer.count, n_kf,
+             be.zero_motion_keyframes)
     return {"packets": handled, "poses_written": writer.count, "keyframes": n_kf}

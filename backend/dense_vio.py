@@ -16,7 +16,7 @@ re-linearised factor would count the same measurements twice.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -31,6 +31,7 @@ from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_sourc
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
 from .window_solvers import Isam2Window, LmWindow, SolverOptions, copy_state
+from .zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +40,14 @@ VIS_HANDLE = 1 << 40
 of their first keyframe, priors are negative."""
 PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS = -1, -2, -3
 WEAK_PRIOR_HANDLE = -1000  # - n: visual-only keyframe n's weak prior at its starting guess
+ZERO_MOTION_HANDLE = -(1 << 40)  # - 2n and - 2n - 1: keyframe n's zero-motion factors (backend.zero_motion)
 WEAK_POSE_SIGMA = (1.0, 10.0)  # rad, m: only keeps a keyframe's pose determined before its edges arrive
 SOLVERS = ("lm", "isam2")  # the window: batch LM with marginal priors, or iSAM2 fixed-lag smoothing
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
+STATIC_BIAS_WINDOW_S = 0.25  # IMU after the first keyframe that tells a static start and its gyro bias (>= 30 samples at 200 Hz)
 
 
 def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam.PriorFactorPose3:
@@ -62,10 +65,17 @@ class DenseVioConfig:
         fm_scale: global feature-metric weight (0 disables the factor even when w^f is sent).
         first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
         first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
-        gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases (around zero).
+        gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases, around zero, or for the gyro
+            around the mean rate when the IMU is at rest around the first keyframe (:meth:`initial_gyro_bias`).
+            MEMS turn-on biases can be large (EuRoC's ADIS16448: 0.08 rad/s about z on V1_01); held at zero
+            by this prior, the tilt error it integrated sent the standing MAV of the V1_01 excerpt 6 m away
+            in 4.7 s.
         depth_rel_sigma: measured (RGB-D) inverse depth std as a fraction of its value.
         mono_scale_rel_sigma: visual-only mono: a loose prior of the first keyframe's starting inverse depth
             (std as a fraction of it) fixes the scale gauge, which nothing else observes.
+        still_flow_grid_px: with an IMU, a keyframe whose motion-filter flow from the previous one is below
+            this (grid px) may get a zero-motion update (``zero_motion``; the IMU and the predicted speed
+            must agree, see :mod:`backend.zero_motion`).
     """
 
     window: int = 8
@@ -78,6 +88,8 @@ class DenseVioConfig:
     depth_damping: float = DEPTH_DAMPING
     depth_rel_sigma: float = 0.02
     mono_scale_rel_sigma: float = 0.5
+    still_flow_grid_px: float = 0.25
+    zero_motion: ZeroMotionConfig = field(default_factory=ZeroMotionConfig)
 
 
 @dataclass
@@ -133,6 +145,8 @@ class DenseVioBackend:
         self.archive: dict[int, _Keyframe] = {}  # every keyframe so far (the window's are the same objects)
         self.imu_factors: dict[int, gtsam.NonlinearFactor] = {}  # n -> the IMU factor from keyframe n to n + 1
         self.first_priors: dict[int, gtsam.NonlinearFactor] = {}
+        self.zero_motion_factors: dict[int, gtsam.NonlinearFactor] = {}  # by handle, kept for the global phase
+        self.zero_motion_keyframes = 0  # keyframes that got a zero-motion update
         self.global_values: gtsam.Values | None = None  # the last global (VI-SLAM) solution
 
     # ---------------------------------------------------------------------------------------- inputs
@@ -146,13 +160,14 @@ class DenseVioBackend:
 
     def add_keyframe(self, frame: int, t: float, disp: np.ndarray, appearance: np.ndarray | None = None,
                      T_wb: np.ndarray | None = None, velocity: np.ndarray | None = None,
-                     disp_obs: np.ndarray | None = None) -> int:
+                     disp_obs: np.ndarray | None = None, image_motion: float | None = None) -> int:
         """Open keyframe ``frame`` at time ``t`` with initial inverse depth ``disp`` (h,w).
 
         The first keyframe needs ``T_wb`` (gravity-aligned with an IMU, the gauge) and takes ``velocity``
         (default 0); later ones are predicted by IMU preintegration from the previous keyframe (without an
         IMU: by constant velocity) unless given. ``disp_obs`` (h,w) is a measured inverse depth (RGB-D; 0 or
-        NaN where unmeasured), a prior with ``depth_rel_sigma``. Returns the keyframe number.
+        NaN where unmeasured), a prior with ``depth_rel_sigma``. ``image_motion`` (grid px) is the frontend's
+        flow from the previous keyframe; with an IMU it feeds the zero-motion test. Returns the keyframe number.
         """
         disp = np.asarray(disp, dtype=float)
         if disp.ndim != 2 or not np.all(np.isfinite(disp)) or np.any(disp <= 0):
@@ -171,11 +186,12 @@ class DenseVioBackend:
             v0 = np.zeros(3) if velocity is None else np.asarray(velocity, float)
             values.insert(X(n), gtsam.Pose3(T_wb))
             values.insert(V(n), v0)
-            values.insert(B(n), make_bias())
+            bias0 = make_bias(self.initial_gyro_bias(t))
+            values.insert(B(n), bias0)
             factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T_wb), self.cfg.first_pose_sigma)
             factors[PRIOR_VEL] = gtsam.PriorFactorVector(V(n), v0, gtsam.noiseModel.Isotropic.Sigma(
                 3, self.cfg.first_velocity_sigma))
-            factors[PRIOR_BIAS] = gtsam.PriorFactorConstantBias(B(n), make_bias(), gtsam.noiseModel.Diagonal.Sigmas(
+            factors[PRIOR_BIAS] = gtsam.PriorFactorConstantBias(B(n), bias0, gtsam.noiseModel.Diagonal.Sigmas(
                 np.array([self.cfg.accel_bias_sigma] * 3 + [self.cfg.gyro_bias_sigma] * 3)))
         else:
             prev = self._latest()
@@ -187,12 +203,21 @@ class DenseVioBackend:
             values.insert(V(n), np.asarray(velocity, float) if velocity is not None else pred.velocity())
             values.insert(B(n), bias)
             factors[prev.n] = imu_factor(prev.n, n, pim)
+            if is_still(self.cfg.zero_motion, self.imu.data(), prev.t, t, image_motion, self.cfg.still_flow_grid_px,
+                        values.atVector(V(n))):
+                still = zero_motion_factors(prev.n, n, self.cfg.zero_motion)
+                factors[ZERO_MOTION_HANDLE - 2 * n], factors[ZERO_MOTION_HANDLE - 2 * n - 1] = still
+                self.zero_motion_keyframes += 1
+                log.debug("keyframe %d (t=%.3f): at rest since keyframe %d (flow %.3f grid px)", n, t, prev.n,
+                          image_motion)
         self._count += 1
         for h, f in factors.items():  # kept for the global phase
             if h in (PRIOR_POSE, PRIOR_VEL, PRIOR_BIAS):
                 self.first_priors[h] = f
             elif 0 <= h < VIS_HANDLE:
                 self.imu_factors[h] = f
+            elif h <= ZERO_MOTION_HANDLE:
+                self.zero_motion_factors[h] = f
         self.active[n] = _Keyframe(n, frame, float(t), disp.copy(),
                                    None if appearance is None else np.asarray(appearance, np.float64),
                                    disp_obs=prior_obs, disp_weight=prior_w)
@@ -341,7 +366,7 @@ class DenseVioBackend:
                 self.add_keyframe(int(packet.new_keyframe), t, depth, T_wb=self.levelled_pose(t), velocity=np.zeros(3),
                                   disp_obs=obs)
             else:
-                self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs)
+                self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs, image_motion=packet.new_keyframe_flow)
         if packet.global_phase:  # without edges: the request for every keyframe's state that opens the phase
             return (self.apply_global(packet) if len(packet.ii) else self.global_state(packet.header.stamp)), poses
         if len(packet.ii):
@@ -386,7 +411,7 @@ class DenseVioBackend:
             if fi in by_frame and fj in by_frame:
                 edges.setdefault(by_frame[fi], []).append(e)
         graph = gtsam.NonlinearFactorGraph()
-        for f in list(self.first_priors.values()) + list(self.imu_factors.values()):
+        for f in [*self.first_priors.values(), *self.imu_factors.values(), *self.zero_motion_factors.values()]:
             graph.add(f)
         dense = {}
         for n, es in edges.items():
@@ -415,7 +440,8 @@ class DenseVioBackend:
             return -np.inf
         t = max([float(x) for x in packet.pose_times] if packet.pose_times is not None else [], default=-np.inf)
         if packet.new_keyframe is not None:
-            t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else LEVELLING_HALF_WINDOW_S))
+            first = max(LEVELLING_HALF_WINDOW_S, STATIC_BIAS_WINDOW_S)
+            t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else first))
         return t + IMU_LOOKAHEAD_S
 
     def flush(self) -> list[tuple[float, np.ndarray]]:
@@ -425,6 +451,19 @@ class DenseVioBackend:
         last = self._latest()
         self._written = last.n
         return [(last.t, self.values.atPose3(X(last.n)).matrix())]
+
+    def initial_gyro_bias(self, t: float) -> np.ndarray:
+        """(3,) gyro bias guess for the first keyframe at ``t``: the mean rate of the IMU samples in the
+        STATIC_BIAS_WINDOW_S after ``t`` when they are at rest by :func:`backend.vi_init.is_static` (then the
+        rate is all bias, as in the classic system's static start), else zero."""
+        from .vi_init import is_static
+
+        imu = self.imu.data()
+        t0, t1 = t, t + STATIC_BIAS_WINDOW_S
+        if len(imu.t) == 0 or not is_static(imu, t0, t1):
+            return np.zeros(3)
+        m = (imu.t >= t0) & (imu.t <= t1)
+        return imu.gyro[m].mean(0)
 
     def levelled_pose(self, t: float) -> np.ndarray:
         """(4,4) T_wb at the origin, yaw 0, whose roll and pitch put the mean specific force of the IMU samples

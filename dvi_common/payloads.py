@@ -114,6 +114,8 @@ class DenseFactorPacketPayload:
             rig; the sources are always left images, which own the inverse depth).
         global_phase: the edges span every keyframe (temporal and spatial, VI-SLAM); the backend answers with
             a batch solution over all keyframes instead of a window step.
+        new_keyframe_flow: optional mean flow (1/8-grid pixels) of the new keyframe from the previous one, as
+            the frontend's motion filter measured it (the backend's zero-motion test; None for the first).
     """
 
     header: Header
@@ -132,3 +134,4 @@ class DenseFactorPacketPayload:
     observed_depth: np.ndarray | None = None
     global_phase: bool = False
     jj_camera: np.ndarray | None = None
+    new_keyframe_flow: float | None = None

@@ -107,6 +107,7 @@ class DviFrontend:
         self.hidden: dict[tuple[int, int], _EdgeState] = {}  # (frame i, frame j) -> GRU state, last targets
         self.archive: dict[int, _Keyframe] = {}  # every keyframe (for the global phase; no appearance kept)
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
+        self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
 
     # ------------------------------------------------------------------------------------ keyframes
     @torch.no_grad()
@@ -122,10 +123,13 @@ class DviFrontend:
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
                        None if enc.app is None else enc.app[0], right_fmap=enc.fmap[1] if len(images) > 1 else None)
+        self.keyframe_flow = None
         if self.keyframes:
             last = self.keyframes[-1]
-            if kf.t - last.t < self.cfg.max_keyframe_gap_s and self._motion(last, kf) < self.cfg.keyframe_flow:
+            flow = self._motion(last, kf)  # also for a keyframe made by the time gap: the backend's zero-motion test
+            if kf.t - last.t < self.cfg.max_keyframe_gap_s and flow < self.cfg.keyframe_flow:
                 return False
+            self.keyframe_flow = flow
         self.keyframes.append(kf)
         self.archive[kf.frame] = kf
         n = len(self.keyframes)
@@ -340,6 +344,7 @@ class DviFrontendSession:
                                        pose_times=np.asarray(self.pending, np.float64))
         if new_keyframe is not None:
             pkt.new_keyframe, pkt.new_keyframe_t = int(new_keyframe), float(t)
+            pkt.new_keyframe_flow = self.fe.keyframe_flow
             init = self._initial_depth()
             if observed is not None:  # RGB-D: start from the measurement where there is one
                 if np.any(observed > 0) and self.state is None:

@@ -64,7 +64,7 @@ def sample_payloads(rng: np.random.Generator) -> list:
                                  np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32)),
         DenseFactorPacketPayload(_header("factors"), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
                                  np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32),
-                                 new_keyframe=42, new_keyframe_t=3.25,
+                                 new_keyframe=42, new_keyframe_t=3.25, new_keyframe_flow=0.375,
                                  new_keyframe_depth=rng.random((h, w)).astype(np.float32),
                                  pose_times=np.array([3.1, 3.15, 3.2]),
                                  observed_depth=np.where(rng.random((h, w)) < 0.5, 0.0, 0.4).astype(np.float32)),
@@ -194,6 +194,18 @@ def test_new_keyframe_needs_its_depth():
         codec.encode(p)
     p.new_keyframe_depth = np.ones((h + 1, w), np.float32)  # disagrees with the targets' grid
     with pytest.raises(InvalidPayload, match="disagrees"):
+        codec.encode(p)
+
+
+@pytest.mark.parametrize("flow, keyframe, reason", [(float("nan"), 3, "finite"), (-0.5, 3, "finite"),
+                                                    (0.5, None, "belongs to a new keyframe")])
+def test_new_keyframe_flow_is_checked(flow, keyframe, reason):
+    h, w = 3, 4
+    p = DenseFactorPacketPayload(_header("factors"), 0, np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                 np.zeros((0, h, w, 2), np.float32), np.zeros((0, h, w, 2), np.float32),
+                                 new_keyframe=keyframe, new_keyframe_flow=flow,
+                                 new_keyframe_depth=None if keyframe is None else np.ones((h, w), np.float32))
+    with pytest.raises(InvalidPayload, match=reason):
         codec.encode(p)
 
 

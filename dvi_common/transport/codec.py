@@ -234,6 +234,8 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
     m.global_phase = bool(p.global_phase)
     if p.jj_camera is not None:
         array_to_proto(p.jj_camera, m.jj_camera)
+    if p.new_keyframe_flow is not None:
+        m.new_keyframe_flow = float(p.new_keyframe_flow)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -250,6 +252,11 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         raise InvalidPayload("observed_depth belongs to a new keyframe")
     if (p.new_keyframe is None) != (p.new_keyframe_depth is None):
         raise InvalidPayload("new_keyframe and new_keyframe_depth come together")
+    if p.new_keyframe_flow is not None:
+        if p.new_keyframe is None:
+            raise InvalidPayload("new_keyframe_flow belongs to a new keyframe")
+        if not (np.isfinite(p.new_keyframe_flow) and p.new_keyframe_flow >= 0):
+            raise InvalidPayload(f"new_keyframe_flow must be finite and >= 0 (got {p.new_keyframe_flow})")
     _check_integer("ii", p.ii)
     _check_integer("jj", p.jj)
     if p.jj_camera is not None:
@@ -276,6 +283,7 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         observed_depth=_optional(m, "observed_depth"),
         global_phase=bool(m.global_phase),
         jj_camera=_optional(m, "jj_camera"),
+        new_keyframe_flow=float(m.new_keyframe_flow) if m.HasField("new_keyframe_flow") else None,
     )
     _factors_check(p)
     return p

@@ -1,0 +1,135 @@
+"""Zero-motion updates (backend.zero_motion): the stillness test, the factors, and both backends on the real
+EuRoC excerpt, where the MAV stands on the ground for its 4.7 s, and on a moving synthetic body."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import V, X
+
+from backend.dense_vio import DenseVioBackend, DenseVioConfig
+from backend.zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
+from dvi_common.data.euroc import EurocSequence
+from dvi_common.data.types import EUROC_IMU_NOISE, ImuData, PinholeCamera
+from dvi_common.geometry import GRAVITY_MAGNITUDE
+from dvi_common.synth.generator import START_TIME_NS, SynthConfig, SyntheticWorld
+
+V101 = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
+needs_excerpt = pytest.mark.skipif(not (V101 / "mav0").is_dir(), reason=f"real EuRoC excerpt not found at {V101}")
+
+STILL_FLOW = 0.1  # grid px: what the network's motion filter reads between still frames (0.12 on the excerpt)
+KEYFRAME_GAP_S = 0.5
+GRID = (12, 20)  # (h, w) of a 160x96 image's 1/8 grid
+
+
+def _imu(rng, n: int, accel_wave: float = 0.0) -> ImuData:
+    """200 Hz samples of a body at rest (gyro bias + noise, gravity), plus an optional 2 Hz acceleration."""
+    t = np.arange(n) / 200.0
+    gyro = np.array([0.002, 0.02, 0.078]) + 0.003 * rng.standard_normal((n, 3))
+    accel = np.array([0.0, 0.0, GRAVITY_MAGNITUDE]) + 0.05 * rng.standard_normal((n, 3))
+    accel[:, 0] += accel_wave * np.sin(2 * np.pi * 2.0 * t)
+    return ImuData(t, gyro, accel)
+
+
+def test_stillness_needs_image_imu_and_speed_to_agree():
+    rng = np.random.default_rng(0)
+    cfg = ZeroMotionConfig()
+    rest, shaken = _imu(rng, 100), _imu(rng, 100, accel_wave=1.0)
+    zero = np.zeros(3)
+    assert is_still(cfg, rest, 0.0, 0.5, STILL_FLOW, 0.25, zero)
+    assert not is_still(cfg, rest, 0.0, 0.5, 0.3, 0.25, zero)  # the image moved
+    assert not is_still(cfg, rest, 0.0, 0.5, None, 0.25, zero)  # not measured
+    assert not is_still(cfg, rest, 0.0, 0.5, float("nan"), 0.25, zero)
+    assert not is_still(cfg, rest, 0.0, 0.5, STILL_FLOW, 0.25, np.array([0.15, 0.0, 0.0]))  # the window says moving
+    assert not is_still(cfg, rest, 0.0, 0.5, STILL_FLOW, 0.25, np.array([np.nan, 0.0, 0.0]))
+    assert not is_still(cfg, shaken, 0.0, 0.5, STILL_FLOW, 0.25, zero)  # the IMU says moving
+    assert not is_still(cfg, rest, 0.0, 0.1, STILL_FLOW, 0.25, zero)  # too few samples to tell
+    assert not is_still(ZeroMotionConfig(enabled=False), rest, 0.0, 0.5, STILL_FLOW, 0.25, zero)
+
+
+def test_zero_motion_factors_vanish_at_rest_and_weigh_motion_by_their_sigmas():
+    cfg = ZeroMotionConfig()
+    between, vel = zero_motion_factors(3, 4, cfg)
+    assert set(between.keys()) == {X(3), X(4)} and set(vel.keys()) == {V(4)}
+    values = gtsam.Values()
+    T = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, 2.0, 0.5]))
+    values.insert(X(3), T)
+    values.insert(X(4), T)
+    values.insert(V(4), np.zeros(3))
+    assert between.error(values) == pytest.approx(0.0, abs=1e-12)
+    assert vel.error(values) == pytest.approx(0.0, abs=1e-12)
+    step = 0.01  # m along the first body axis, and m/s
+    values.update(X(4), T.compose(gtsam.Pose3(gtsam.Rot3(), np.array([step, 0.0, 0.0]))))
+    values.update(V(4), np.array([0.0, step, 0.0]))
+    assert between.error(values) == pytest.approx(0.5 * (step / cfg.pos_sigma) ** 2, rel=1e-6)
+    assert vel.error(values) == pytest.approx(0.5 * (step / cfg.vel_sigma) ** 2, rel=1e-6)
+
+
+def _dense_backend() -> DenseVioBackend:
+    cam = PinholeCamera("cam0", 160, 96, 80.0, 80.0, 79.5, 47.5)
+    return DenseVioBackend(cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=6), solver="lm")
+
+
+def _run_dense_on_imu(be: DenseVioBackend, imu: ImuData, times: np.ndarray, T_wb0, v0, image_motion) -> np.ndarray:
+    """Keyframes at ``times`` with no visual edges: the IMU factors and whatever zero-motion updates the
+    backend makes; ``T_wb0`` None levels the first keyframe by the accelerometer. Returns (K,3) estimated
+    positions."""
+    k = 0
+    for n, t in enumerate(times):
+        while k < len(imu.t) and imu.t[k] <= t + 0.3:  # the first keyframe looks 0.25 s ahead
+            be.add_imu(imu.t[k], imu.gyro[k], imu.accel[k])
+            k += 1
+        disp = np.full(GRID, 0.4)
+        if n == 0:
+            be.add_keyframe(0, t, disp, T_wb=be.levelled_pose(t) if T_wb0 is None else T_wb0, velocity=v0)
+        else:
+            be.add_keyframe(n, t, disp, image_motion=image_motion)
+    return np.stack([be.all_values().atPose3(X(n)).translation() for n in range(len(times))])
+
+
+@needs_excerpt
+def test_dense_backend_holds_a_standing_mav_on_real_imu():
+    imu = EurocSequence(V101).imu
+    times = imu.t[0] + 0.2 + KEYFRAME_GAP_S * np.arange(9)
+    be = _dense_backend()
+    still = _run_dense_on_imu(be, imu, times, None, np.zeros(3), STILL_FLOW)
+    be_blind = _dense_backend()
+    blind = _run_dense_on_imu(be_blind, imu, times, None, np.zeros(3), None)
+    drift_still = np.linalg.norm(still - still[0], axis=1).max()
+    drift_blind = np.linalg.norm(blind - blind[0], axis=1).max()
+    print(f"standing MAV, IMU only: {drift_blind * 100:.1f} cm drift; with zero-motion updates "
+          f"({be.zero_motion_keyframes} keyframes): {drift_still * 100:.2f} cm")
+    assert be.zero_motion_keyframes == len(times) - 1 and be_blind.zero_motion_keyframes == 0
+    assert drift_still < 0.01
+    assert drift_blind > 5 * drift_still
+
+
+def test_dense_backend_does_not_stop_a_moving_body_that_the_image_calls_still():
+    world = SyntheticWorld(SynthConfig(seed=3, duration=6.0, motion="slow", width=64, height=48))
+    imu, _, _ = world.imu(noisy=True)
+    times = START_TIME_NS * 1e-9 + 0.3 + KEYFRAME_GAP_S * np.arange(9)
+    be = _dense_backend()
+    T_wb0 = world.body_pose(times[:1])[0]
+    v0 = world.trajectory.position(world.local_time(times[:1]), 1)[0]
+    _run_dense_on_imu(be, imu, times, T_wb0, v0, STILL_FLOW)  # a false "the image did not move"
+    assert be.zero_motion_keyframes == 0
+
+
+@needs_excerpt
+def test_classic_mono_vio_stays_put_on_the_real_standing_excerpt(tmp_path):
+    """End to end (KLT frontend, smart factors, LM window) on real images: before the zero-motion update the
+    estimate wandered 0.42 m while the MAV moved 17 mm (ATE 0.118 m)."""
+    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(V101), "--system", "classic", "--sensors",
+                        "mono-imu", "--solver", "lm", "--sequential", "--out", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    print(f"classic mono-imu on the standing excerpt: ATE {m['ate_rmse'] * 100:.2f} cm, path {m['est_length_m']:.3f} m")
+    assert m["ate_rmse"] < 0.02
+    assert m["est_length_m"] < 0.1
