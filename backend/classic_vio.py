@@ -62,6 +62,7 @@ SENSORS = ("stereo-imu", "mono-imu")
 _MAX_GATE_REMOVALS = 2  # observations a rebuild may drop from one track
 INIT_LM_ITERATIONS_PER_KEYFRAME = 2  # while the buffered keyframes are added for the refinement
 INIT_REFINE_ITERATIONS = 30
+MIN_SHARED_TRACKS = 10  # tracks two frames must share before their median motion says anything
 
 
 @dataclass
@@ -149,12 +150,16 @@ class _Keyframe:
 
 def median_track_motion(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
     """Median pixel displacement of the tracks (id -> (2,) left-image pixel) seen in both ``a`` and ``b``; inf
-    when none is (the median: robust to the frontend's few gross outliers)."""
+    when fewer than MIN_SHARED_TRACKS are (the median: robust to the frontend's few gross outliers, but not
+    to a handful of survivors deciding for an image whose other tracks were lost)."""
     common = [i for i in a if i in b]
-    return float(np.median([np.linalg.norm(b[i] - a[i]) for i in common])) if common else np.inf
+    if len(common) < MIN_SHARED_TRACKS:
+        return np.inf
+    return float(np.median([np.linalg.norm(b[i] - a[i]) for i in common]))
 
 
 def _left_tracks(payload: TrackedFeaturesPayload) -> dict[int, np.ndarray]:
+    """Track id -> (2,) left-image pixel of one frame's features."""
     return {int(i): uv for i, uv in zip(payload.track_ids, payload.uv_left)}
 
 
@@ -325,7 +330,7 @@ class ClassicVioBackend:
         """Joint visual-inertial refinement of the aligned states by batch LM over all buffered
         keyframes (the linear alignment leaves mono scale errors of 5-20 % on slow motion, which an
         incremental iSAM2 start does not recover from)."""
-        solver = self._solver
+        solver, zero_motion_before = self._solver, self.zero_motion_keyframes
         self._solver = LmWindow(SolverOptions(window=len(buf) + 1, lm_iterations=INIT_LM_ITERATIONS_PER_KEYFRAME))
         for p, st in zip(buf, states):
             self._add_keyframe(p, st, static=False)
@@ -333,7 +338,7 @@ class ClassicVioBackend:
         out = [(gtsam.NavState(est.atPose3(X(kf.k)), est.atVector(V(kf.k))), est.atConstantBias(B(kf.k)))
                for kf in self._keyframes]
         self._solver, self._keyframes, self._tracks = solver, [], {}
-        self.zero_motion_keyframes = 0  # the refinement's keyframes are added again below
+        self.zero_motion_keyframes = zero_motion_before  # the refinement's keyframes are added again after this
         self._estimate, self._next_k, self._history = gtsam.Values(), 0, {}
         return out
 

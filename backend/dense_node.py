@@ -78,4 +78,5 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
     n_kf = 0 if keyframes is None else len(keyframes.t)
     log.info("backend: %d packets handled, %d poses written, %d keyframes (%d at rest)", handled, writer.count, n_kf,
              be.zero_motion_keyframes)
-    return {"packets": handled, "poses_written": writer.count, "keyframes": n_kf}
+    return {"packets": handled, "poses_written": writer.count, "keyframes": n_kf,
+            "zero_motion_keyframes": be.zero_motion_keyframes}

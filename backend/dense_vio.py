@@ -47,7 +47,6 @@ IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than th
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
-STATIC_BIAS_WINDOW_S = 0.25  # IMU after the first keyframe that tells a static start and its gyro bias (>= 30 samples at 200 Hz)
 
 
 def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam.PriorFactorPose3:
@@ -65,8 +64,8 @@ class DenseVioConfig:
         fm_scale: global feature-metric weight (0 disables the factor even when w^f is sent).
         first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
         first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
-        gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases, around zero, or for the gyro
-            around the mean rate when the IMU is at rest around the first keyframe (:meth:`initial_gyro_bias`).
+        gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases, around zero; for the gyro
+            around the mean rate instead when the first keyframe pair is at rest (:meth:`_rest_start_bias`).
             MEMS turn-on biases can be large (EuRoC's ADIS16448: 0.08 rad/s about z on V1_01); held at zero
             by this prior, the tilt error it integrated sent the standing MAV of the V1_01 excerpt 6 m away
             in 4.7 s.
@@ -186,15 +185,15 @@ class DenseVioBackend:
             v0 = np.zeros(3) if velocity is None else np.asarray(velocity, float)
             values.insert(X(n), gtsam.Pose3(T_wb))
             values.insert(V(n), v0)
-            bias0 = make_bias(self.initial_gyro_bias(t))
-            values.insert(B(n), bias0)
+            values.insert(B(n), make_bias())
             factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T_wb), self.cfg.first_pose_sigma)
             factors[PRIOR_VEL] = gtsam.PriorFactorVector(V(n), v0, gtsam.noiseModel.Isotropic.Sigma(
                 3, self.cfg.first_velocity_sigma))
-            factors[PRIOR_BIAS] = gtsam.PriorFactorConstantBias(B(n), bias0, gtsam.noiseModel.Diagonal.Sigmas(
-                np.array([self.cfg.accel_bias_sigma] * 3 + [self.cfg.gyro_bias_sigma] * 3)))
+            factors[PRIOR_BIAS] = self._bias_prior(n, make_bias())
         else:
             prev = self._latest()
+            if n == 1 and (rest_bias := self._rest_start_bias(prev, t, image_motion)) is not None:
+                factors[PRIOR_BIAS] = self._bias_prior(prev.n, rest_bias)  # replaces the zero-centred one
             pim = self._preintegrate(prev, t, 1.0)
             bias = self.values.atConstantBias(B(prev.n))
             pred = pim.predict(make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n))),
@@ -225,6 +224,11 @@ class DenseVioBackend:
         self.archive[n] = self.active[n]
         self._solve(n, values, factors, [])
         return n
+
+    def _bias_prior(self, n: int, bias: gtsam.imuBias.ConstantBias) -> gtsam.PriorFactorConstantBias:
+        """The first keyframe's bias prior at ``bias`` with the configured sigmas."""
+        return gtsam.PriorFactorConstantBias(B(n), bias, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([self.cfg.accel_bias_sigma] * 3 + [self.cfg.gyro_bias_sigma] * 3)))
 
     def _depth_prior(self, disp: np.ndarray, disp_obs: np.ndarray | None, first: bool):
         """(obs, weight) of a new keyframe's inverse-depth prior, or (None, None)."""
@@ -440,8 +444,7 @@ class DenseVioBackend:
             return -np.inf
         t = max([float(x) for x in packet.pose_times] if packet.pose_times is not None else [], default=-np.inf)
         if packet.new_keyframe is not None:
-            first = max(LEVELLING_HALF_WINDOW_S, STATIC_BIAS_WINDOW_S)
-            t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else first))
+            t = max(t, float(packet.new_keyframe_t) + (0.0 if self.active else LEVELLING_HALF_WINDOW_S))
         return t + IMU_LOOKAHEAD_S
 
     def flush(self) -> list[tuple[float, np.ndarray]]:
@@ -452,18 +455,24 @@ class DenseVioBackend:
         self._written = last.n
         return [(last.t, self.values.atPose3(X(last.n)).matrix())]
 
-    def initial_gyro_bias(self, t: float) -> np.ndarray:
-        """(3,) gyro bias guess for the first keyframe at ``t``: the mean rate of the IMU samples in the
-        STATIC_BIAS_WINDOW_S after ``t`` when they are at rest by :func:`backend.vi_init.is_static` (then the
-        rate is all bias, as in the classic system's static start), else zero."""
-        from .vi_init import is_static
-
+    def _rest_start_bias(self, prev: _Keyframe, t: float, image_motion: float | None):
+        """The first keyframe pair (``prev`` -> the keyframe at ``t``): if it is still by every zero-motion
+        test, with the speed predicted from the gyro bias that rest implies (the mean rate over the pair, as
+        in the classic system's static start; accel bias stays zero, not separable from tilt at rest), that
+        bias (``gtsam.imuBias.ConstantBias``), now also ``prev``'s estimate; else None, nothing changed."""
         imu = self.imu.data()
-        t0, t1 = t, t + STATIC_BIAS_WINDOW_S
-        if len(imu.t) == 0 or not is_static(imu, t0, t1):
-            return np.zeros(3)
-        m = (imu.t >= t0) & (imu.t <= t1)
-        return imu.gyro[m].mean(0)
+        m = (imu.t >= prev.t) & (imu.t <= t)
+        if not m.any():
+            return None
+        old = self.values.atConstantBias(B(prev.n))
+        trial = make_bias(imu.gyro[m].mean(0))
+        self.values.update(B(prev.n), trial)
+        pred = self._preintegrate(prev, t, 1.0).predict(
+            make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n))), trial)
+        if is_still(self.cfg.zero_motion, imu, prev.t, t, image_motion, self.cfg.still_flow_grid_px, pred.velocity()):
+            return trial
+        self.values.update(B(prev.n), old)
+        return None
 
     def levelled_pose(self, t: float) -> np.ndarray:
         """(4,4) T_wb at the origin, yaw 0, whose roll and pitch put the mean specific force of the IMU samples

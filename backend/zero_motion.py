@@ -56,6 +56,8 @@ def is_still(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_mo
     """Whether the body stood still between keyframes at ``t0`` and ``t1`` (s).
 
     Args:
+        cfg: the tests' settings (``cfg.enabled`` False: never still).
+        imu: the IMU samples (body frame) covering ``[t0, t1]``; ``gravity``: its magnitude (m/s^2).
         image_motion: how far the image moved between the two keyframes (the caller's unit: median track
             displacement in px, or the network's mean flow in grid px); None (not measured) is never still.
         image_threshold: the same unit; below it the image counts as still.
@@ -69,7 +71,12 @@ def is_still(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_mo
 
 
 def zero_motion_factors(k0: int, k1: int, cfg: ZeroMotionConfig) -> tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor]:
-    """(no-motion factor X(k0) -> X(k1) at the identity, zero-velocity prior on V(k1))."""
+    """(no-motion factor, zero-velocity prior) for keyframes k0 -> k1.
+
+    The no-motion factor is ``BetweenFactorPose3(X(k0), X(k1), identity)`` on the body poses ``T_wb``: its error
+    is the relative pose ``T_wb(k0)^-1 T_wb(k1)`` in GTSAM's Pose3 tangent order (rotation, then translation in
+    the k0 body frame), so ``rot_sigma`` and ``pos_sigma`` are in that frame. The prior holds the world-frame
+    velocity ``V(k1)`` at zero."""
     pose_noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, cfg.rot_sigma), np.full(3, cfg.pos_sigma)])
     return (gtsam.BetweenFactorPose3(X(k0), X(k1), gtsam.Pose3(), pose_noise),
             gtsam.PriorFactorVector(V(k1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg.vel_sigma)))

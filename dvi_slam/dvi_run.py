@@ -127,4 +127,4 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     if (glob := be.global_trajectory()) is not None:
         write_tum(out / GLOBAL_FILE, glob)
     log.info("%d keyframes, %d of them at rest (zero-motion update)", keyframes, be.zero_motion_keyframes)
-    return {"wall_s": time.time() - t0, "keyframes": keyframes}
+    return {"wall_s": time.time() - t0, "keyframes": keyframes, "zero_motion_keyframes": be.zero_motion_keyframes}

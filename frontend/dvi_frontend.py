@@ -129,7 +129,7 @@ class DviFrontend:
             flow = self._motion(last, kf)  # also for a keyframe made by the time gap: the backend's zero-motion test
             if kf.t - last.t < self.cfg.max_keyframe_gap_s and flow < self.cfg.keyframe_flow:
                 return False
-            self.keyframe_flow = flow
+            self.keyframe_flow = flow if np.isfinite(flow) else None  # not measured: never "still"
         self.keyframes.append(kf)
         self.archive[kf.frame] = kf
         n = len(self.keyframes)

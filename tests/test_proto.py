@@ -197,7 +197,7 @@ def test_new_keyframe_needs_its_depth():
         codec.encode(p)
 
 
-@pytest.mark.parametrize("flow, keyframe, reason", [(float("nan"), 3, "finite"), (-0.5, 3, "finite"),
+@pytest.mark.parametrize("flow, keyframe, reason", [(float("nan"), 3, "finite"), (-0.5, 3, "finite"), (1e39, 3, "finite"),
                                                     (0.5, None, "belongs to a new keyframe")])
 def test_new_keyframe_flow_is_checked(flow, keyframe, reason):
     h, w = 3, 4

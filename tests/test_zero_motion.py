@@ -11,7 +11,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import V, X
+from gtsam.symbol_shorthand import B, V, X
 
 from backend.dense_vio import DenseVioBackend, DenseVioConfig
 from backend.zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
@@ -108,6 +108,23 @@ def test_dense_backend_holds_a_standing_mav_on_real_imu():
     assert be.zero_motion_keyframes == len(times) - 1 and be_blind.zero_motion_keyframes == 0
     assert drift_still < 0.01
     assert drift_blind > 5 * drift_still
+    # the start at rest also told the gyro bias (EuRoC's ground truth: 0.077 rad/s about z); the blind run's
+    # prior keeps it near zero
+    true_bg = np.array([-0.0022, 0.0215, 0.0770])
+    assert np.abs(be.all_values().atConstantBias(B(0)).gyroscope() - true_bg).max() < 0.005
+    assert np.abs(be_blind.all_values().atConstantBias(B(0)).gyroscope()[2]) < 0.04
+
+
+def test_dense_backend_does_not_stop_a_body_in_uniform_motion():
+    """Uniform motion reads like rest on the IMU and, before a far scene, on the image: only the speed the
+    window predicts from the first keyframe's velocity tells them apart."""
+    imu = _imu(np.random.default_rng(1), 1200)
+    imu.t = imu.t + 100.0
+    times = 100.2 + KEYFRAME_GAP_S * np.arange(9)
+    for v0, expected in ((np.array([0.3, 0.0, 0.0]), 0), (np.zeros(3), len(times) - 1)):
+        be = _dense_backend()
+        _run_dense_on_imu(be, imu, times, np.eye(4), v0, STILL_FLOW)
+        assert be.zero_motion_keyframes == expected, v0
 
 
 def test_dense_backend_does_not_stop_a_moving_body_that_the_image_calls_still():

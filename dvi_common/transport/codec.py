@@ -255,7 +255,7 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
     if p.new_keyframe_flow is not None:
         if p.new_keyframe is None:
             raise InvalidPayload("new_keyframe_flow belongs to a new keyframe")
-        if not (np.isfinite(p.new_keyframe_flow) and p.new_keyframe_flow >= 0):
+        if not (np.isfinite(np.float32(p.new_keyframe_flow)) and p.new_keyframe_flow >= 0):  # the wire's float32
             raise InvalidPayload(f"new_keyframe_flow must be finite and >= 0 (got {p.new_keyframe_flow})")
     _check_integer("ii", p.ii)
     _check_integer("jj", p.jj)
