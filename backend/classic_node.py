@@ -10,7 +10,7 @@ from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage
 from dvi_common.trajectory_io import TumWriter, write_tum
 from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_IMU, TOPIC_STATE
 
-from .classic_vio import ClassicVioBackend
+from .classic_vio import ClassicVioBackend, ClassicVioConfig
 
 log = logging.getLogger(__name__)
 
@@ -23,10 +23,10 @@ TRAILING_IMU_WAIT_S = 0.5
 
 def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuNoise, out_dir: str | Path,
                         solver: str = "isam2", sensors: str = "stereo-imu", window: int = 10,
-                        idle_timeout_s: float = 60.0) -> dict:
+                        idle_timeout_s: float = 60.0, config: ClassicVioConfig | None = None) -> dict:
     """Run until the frontend finished and all its feature packets are handled; returns counts."""
     out = Path(out_dir)
-    backend = ClassicVioBackend(cameras, imu_noise, solver=solver, window=window, sensors=sensors)
+    backend = ClassicVioBackend(cameras, imu_noise, solver=solver, window=window, sensors=sensors, config=config)
     # status first: once producers see our data subscriptions, our status subscription already exists
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
     features = transport.subscribe(TOPIC_FEATURES)

@@ -191,7 +191,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     resolution = args.resolution or CLASSIC_RESOLUTION
     opt = RunOptions(system=args.system, sensors=args.sensors, solver=args.solver, window=args.window,
                      resolution=resolution, timeout_s=args.timeout, max_frames=args.max_frames,
-                     realtime=args.realtime)
+                     realtime=args.realtime, zero_motion=args.zero_motion)
     seq = open_sequence(args.dataset, stereo=args.sensors == "stereo-imu", resolution=resolution)
     if seq.imu is None or seq.imu_noise is None:
         raise DataError("the classic system needs IMU data and its noise parameters (imu0/sensor.yaml)",
@@ -244,14 +244,15 @@ def _run_dvi(args: argparse.Namespace) -> int:
     opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
-                     global_iterations=args.global_iterations)
+                     global_iterations=args.global_iterations, zero_motion=args.zero_motion)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
         if args.sequential:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
-                                        global_iterations=args.global_iterations, solver=args.solver)
+                                        global_iterations=args.global_iterations, solver=args.solver,
+                                        zero_motion=args.zero_motion)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -336,6 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "mono | rgbd | rgbd-imu")
     r.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
+    r.add_argument("--no-zero-motion", dest="zero_motion", action="store_false",
+                   help="no zero-motion updates (no-motion and zero-velocity factors while the body stands still)")
     r.add_argument("--resolution", type=_resolution, default=None,
                    help="WxH (default: 376x240 for classic, the network's training size for dvi)")
     r.add_argument("--out", required=True, help="folder for trajectory.tum, metrics.json, plot, logs")

@@ -57,12 +57,13 @@ def imu_rate_hz(seq) -> float:
     return 1.0 / float(np.median(np.diff(seq.imu.t)))
 
 
-def backend_config(window: int = 8):
+def backend_config(window: int = 8, zero_motion: bool = True):
     """The dense VIO settings of a run (sequential and processes alike)."""
     from backend.dense_vio import DenseVioConfig
+    from backend.zero_motion import ZeroMotionConfig
 
     return DenseVioConfig(window=window, first_velocity_sigma=FIRST_VELOCITY_SIGMA,
-                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3))
+                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), zero_motion=ZeroMotionConfig(enabled=zero_motion))
 
 
 GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
@@ -70,7 +71,7 @@ GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
-                       global_iterations: int = 0, solver: str = "lm") -> dict:
+                       global_iterations: int = 0, solver: str = "lm", zero_motion: bool = True) -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -88,8 +89,8 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
                      right_camera=right)
     rate = imu_rate_hz(seq) if inertial else None
-    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window), right_camera=right,
-                         solver=solver)
+    be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window, zero_motion),
+                         right_camera=right, solver=solver)
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))

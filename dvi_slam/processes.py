@@ -173,6 +173,8 @@ def main_backend(argv=None) -> int:
         p.add_argument("--system", choices=SYSTEMS, default="classic")
         p.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
         p.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
+        p.add_argument("--no-zero-motion", dest="zero_motion", action="store_false",
+                       help="no zero-motion updates while the body stands still")
 
     def run(args, seq, transport):
         inertial = args.sensors.endswith("imu")
@@ -189,14 +191,18 @@ def main_backend(argv=None) -> int:
             noise = seq.imu_noise if inertial else None
             rate = imu_rate_hz(seq) if inertial else None
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
-            return run_dvi_backend(transport, seq.camera, noise, rate, args.out, backend_config(args.window),
+            return run_dvi_backend(transport, seq.camera, noise, rate, args.out,
+                                   backend_config(args.window, args.zero_motion),
                                    idle_timeout_s=args.idle_timeout, right_camera=right, solver=args.solver)
         _check_sensors(args, CLASSIC_SENSORS)
         from backend.classic_node import run_classic_backend
 
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
+        from .run import classic_config
+
         return run_classic_backend(transport, cams, seq.imu_noise, args.out, solver=args.solver,
-                                   sensors=args.sensors, window=args.window, idle_timeout_s=args.idle_timeout)
+                                   sensors=args.sensors, window=args.window, idle_timeout_s=args.idle_timeout,
+                                   config=classic_config(args.zero_motion))
 
     return _main("backend", argv, build, run)
 

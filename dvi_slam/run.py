@@ -60,6 +60,15 @@ class RunOptions:
     iterations: int = 4  # dvi: network + backend iterations per keyframe
     onnx: str | None = None  # dvi: onnxruntime export folder
     global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
+    zero_motion: bool = True  # backend: zero-motion updates while the body stands still
+
+
+def classic_config(zero_motion: bool = True):
+    """The classic backend's settings of a run (sequential and processes alike)."""
+    from backend.classic_vio import ClassicVioConfig
+    from backend.zero_motion import ZeroMotionConfig
+
+    return ClassicVioConfig(zero_motion=ZeroMotionConfig(enabled=zero_motion))
 
 
 def _free_ports(n: int) -> list[int]:
@@ -91,7 +100,7 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
             "--idle-timeout", str(opt.idle_timeout_s), "--die-with-parent"]
     argv = {
         "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
-                           "--system", opt.system],
+                           "--system", opt.system] + ([] if opt.zero_motion else ["--no-zero-motion"]),
         "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
         + (["--weights", opt.weights] if opt.weights else [])
@@ -153,7 +162,8 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     out.mkdir(parents=True, exist_ok=True)
     cams = seq.cameras[:2] if opt.sensors == "stereo-imu" else seq.cameras[:1]
     fe = ClassicFrontend(cams)
-    be = ClassicVioBackend(cams, seq.imu_noise, solver=opt.solver, window=opt.window, sensors=opt.sensors)
+    be = ClassicVioBackend(cams, seq.imu_noise, solver=opt.solver, window=opt.window, sensors=opt.sensors,
+                           config=classic_config(opt.zero_motion))
     t0 = time.time()
     k_imu = 0
     n = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))

@@ -139,14 +139,21 @@ def test_dense_backend_does_not_stop_a_moving_body_that_the_image_calls_still():
 
 
 @needs_excerpt
-def test_classic_mono_vio_stays_put_on_the_real_standing_excerpt(tmp_path):
-    """End to end (KLT frontend, smart factors, LM window) on real images: before the zero-motion update the
-    estimate wandered 0.42 m while the MAV moved 17 mm (ATE 0.118 m)."""
-    r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(V101), "--system", "classic", "--sensors",
-                        "mono-imu", "--solver", "lm", "--sequential", "--out", str(tmp_path), "--json"],
-                       capture_output=True, text=True, timeout=300)
+@pytest.mark.parametrize("mode, zero_motion", [("sequential", True), ("sequential", False), ("processes", False)])
+def test_classic_mono_vio_stays_put_on_the_real_standing_excerpt(tmp_path, mode, zero_motion):
+    """End to end (KLT frontend, smart factors, LM window) on real images: without the zero-motion updates
+    (``--no-zero-motion``, also through the backend process) the estimate wanders 0.42 m while the MAV moves
+    17 mm (ATE 0.118 m)."""
+    cmd = [sys.executable, "-m", "dvi_slam.cli", "run", str(V101), "--system", "classic", "--sensors", "mono-imu",
+           "--solver", "lm", "--out", str(tmp_path), "--json"]
+    cmd += ["--sequential"] if mode == "sequential" else []
+    cmd += [] if zero_motion else ["--no-zero-motion"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads(r.stdout.strip().splitlines()[-1])
-    print(f"classic mono-imu on the standing excerpt: ATE {m['ate_rmse'] * 100:.2f} cm, path {m['est_length_m']:.3f} m")
-    assert m["ate_rmse"] < 0.02
-    assert m["est_length_m"] < 0.1
+    print(f"classic mono-imu {mode}, zero motion {zero_motion}: ATE {m['ate_rmse'] * 100:.2f} cm, "
+          f"path {m['est_length_m']:.3f} m")
+    if zero_motion:
+        assert m["ate_rmse"] < 0.02 and m["est_length_m"] < 0.1
+    else:
+        assert m["ate_rmse"] > 0.05 and m["est_length_m"] > 0.2
