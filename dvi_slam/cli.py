@@ -279,12 +279,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
         run_args = argparse.Namespace(dataset=str(seq_dir), system="dvi", sensors=sensors, solver=args.solver,
                                       window=8, resolution=None, out=str(out / f"run_dvi_{sensors}_{args.solver}"),
                                       sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json,
-                                      weights=args.weights, iterations=4, global_iterations=0, onnx=None)
+                                      weights=args.weights, iterations=4, global_iterations=0, onnx=None,
+                                      zero_motion=True)
         return cmd_run(run_args)
     sensors = args.sensors or "stereo-imu"
     run_args = argparse.Namespace(dataset=str(seq_dir), system="classic", sensors=sensors, solver=args.solver,
                                   window=10, resolution=(376, 240), out=str(out / f"run_{sensors}_{args.solver}"),
-                                  sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json)
+                                  sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json,
+                                  zero_motion=True)
     return cmd_run(run_args)
 
 

@@ -89,3 +89,12 @@ def test_bench_helpers(tmp_path):
     assert table.splitlines() == ["| d | X (m) | N |", "|---|---|---|", "| a | 0.123 | 7 |", "| b | failed: boom |  |"]
     out = run_cli_json(["info", str(tmp_path / "missing"), "--json"], timeout_s=120)
     assert "error" in out and "missing" in out["error"]
+
+
+@pytest.mark.parametrize("system", ["classic", "dvi"])
+def test_demo_runs_end_to_end(tmp_path, system):
+    """The README's main job, on a short sequence: synth once, then run the system (three processes)."""
+    r = _cli("demo", "--out", str(tmp_path), "--duration", "4", "--system", system, "--solver", "lm", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["system"] == system and m["keyframes"] >= 2 and m["ate_rmse"] is not None
