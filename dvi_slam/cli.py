@@ -269,25 +269,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     seq_dir = out / f"synth_seed{args.seed}_{args.motion}"
     if not (seq_dir / "mav0").is_dir():
-        rc = cmd_synth(argparse.Namespace(out=str(seq_dir), seed=args.seed, duration=args.duration,
-                                          motion=args.motion, stereo=True, width=376, height=240, workers=None,
-                                          quiet=True))
+        # both steps take their options from their own parsers, so the defaults (and options added later) hold
+        rc = cmd_synth(build_parser().parse_args(["synth", str(seq_dir), "--seed", str(args.seed), "--duration",
+                                                  str(args.duration), "--motion", args.motion, "--stereo",
+                                                  "--width", "376", "--height", "240", "--quiet"]))
         if rc:
             return rc
     if args.system == "dvi":
         sensors = args.sensors or "mono-imu"
-        run_args = argparse.Namespace(dataset=str(seq_dir), system="dvi", sensors=sensors, solver=args.solver,
-                                      window=8, resolution=None, out=str(out / f"run_dvi_{sensors}_{args.solver}"),
-                                      sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json,
-                                      weights=args.weights, iterations=4, global_iterations=0, onnx=None,
-                                      zero_motion=True)
-        return cmd_run(run_args)
-    sensors = args.sensors or "stereo-imu"
-    run_args = argparse.Namespace(dataset=str(seq_dir), system="classic", sensors=sensors, solver=args.solver,
-                                  window=10, resolution=(376, 240), out=str(out / f"run_{sensors}_{args.solver}"),
-                                  sequential=False, realtime=0.0, max_frames=None, timeout=1800.0, json=args.json,
-                                  zero_motion=True)
-    return cmd_run(run_args)
+        argv = ["--system", "dvi", "--window", "8", "--out", str(out / f"run_dvi_{sensors}_{args.solver}")]
+        argv += ["--weights", args.weights] if args.weights else []
+    else:
+        sensors = args.sensors or "stereo-imu"
+        argv = ["--system", "classic", "--resolution", "376x240", "--out", str(out / f"run_{sensors}_{args.solver}")]
+    argv += ["--sensors", sensors, "--solver", args.solver] + (["--json"] if args.json else [])
+    return cmd_run(build_parser().parse_args(["run", str(seq_dir), *argv]))
 
 
 def build_parser() -> argparse.ArgumentParser:
