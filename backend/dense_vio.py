@@ -192,12 +192,13 @@ class DenseVioBackend:
             factors[PRIOR_BIAS] = self._bias_prior(n, make_bias())
         else:
             prev = self._latest()
-            if n == 1 and (rest_bias := self._rest_start_bias(prev, t, image_motion)) is not None:
+            rest = self._rest_start_bias(prev, t, image_motion) if n == 1 else None
+            if rest is not None:
+                rest_bias, pim, pred = rest
                 factors[PRIOR_BIAS] = self._bias_prior(prev.n, rest_bias)  # replaces the zero-centred one
-            pim = self._preintegrate(prev, t, 1.0)
+            else:
+                pim, pred = self._predict(prev, t)
             bias = self.values.atConstantBias(B(prev.n))
-            pred = pim.predict(make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n))),
-                               bias)
             values.insert(X(n), gtsam.Pose3(T_wb) if T_wb is not None else pred.pose())
             values.insert(V(n), np.asarray(velocity, float) if velocity is not None else pred.velocity())
             values.insert(B(n), bias)
@@ -455,11 +456,19 @@ class DenseVioBackend:
         self._written = last.n
         return [(last.t, self.values.atPose3(X(last.n)).matrix())]
 
+    def _predict(self, prev: _Keyframe, t: float):
+        """(preintegrated IMU from ``prev`` to ``t`` at ``prev``'s bias estimate, the ``gtsam.NavState`` it
+        predicts at ``t`` from ``prev``'s estimate)."""
+        pim = self._preintegrate(prev, t, 1.0)
+        state = make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n)))
+        return pim, pim.predict(state, self.values.atConstantBias(B(prev.n)))
+
     def _rest_start_bias(self, prev: _Keyframe, t: float, image_motion: float | None):
         """The first keyframe pair (``prev`` -> the keyframe at ``t``): if it is still by every zero-motion
         test, with the speed predicted from the gyro bias that rest implies (the mean rate over the pair, as
-        in the classic system's static start; accel bias stays zero, not separable from tilt at rest), that
-        bias (``gtsam.imuBias.ConstantBias``), now also ``prev``'s estimate; else None, nothing changed."""
+        in the classic system's static start; accel bias stays zero, not separable from tilt at rest),
+        (that bias as ``gtsam.imuBias.ConstantBias``, now also ``prev``'s estimate, and :meth:`_predict` at it);
+        else None, nothing changed."""
         imu = self.imu.data()
         m = (imu.t >= prev.t) & (imu.t <= t)
         if not m.any():
@@ -467,10 +476,9 @@ class DenseVioBackend:
         old = self.values.atConstantBias(B(prev.n))
         trial = make_bias(imu.gyro[m].mean(0))
         self.values.update(B(prev.n), trial)
-        pred = self._preintegrate(prev, t, 1.0).predict(
-            make_state(self.values.atPose3(X(prev.n)).matrix(), self.values.atVector(V(prev.n))), trial)
+        pim, pred = self._predict(prev, t)
         if is_still(self.cfg.zero_motion, imu, prev.t, t, image_motion, self.cfg.still_flow_grid_px, pred.velocity()):
-            return trial
+            return trial, pim, pred
         self.values.update(B(prev.n), old)
         return None
 
@@ -518,9 +526,7 @@ class DenseVioBackend:
             return self._extrapolate(t)
         if self.imu.t_last < t - MAX_EXTRAPOLATION_S:
             return None
-        pim = self._preintegrate(last, t, 1.0)
-        state = make_state(self.values.atPose3(X(last.n)).matrix(), self.values.atVector(V(last.n)))
-        return state_T_wb(pim.predict(state, self.values.atConstantBias(B(last.n))))
+        return state_T_wb(self._predict(last, t)[1])
 
     def frozen_frames(self) -> list[int]:
         """Frame indices of window keyframes whose edges are no longer used (see module notes)."""
