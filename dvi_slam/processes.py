@@ -197,9 +197,9 @@ def main_backend(argv=None) -> int:
         _check_sensors(args, CLASSIC_SENSORS)
         from backend.classic_node import run_classic_backend
 
-        cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
         from .run import classic_config
 
+        cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
         return run_classic_backend(transport, cams, seq.imu_noise, args.out, solver=args.solver,
                                    sensors=args.sensors, window=args.window, idle_timeout_s=args.idle_timeout,
                                    config=classic_config(args.zero_motion))

@@ -17,12 +17,13 @@ EMA_KEY = "ema"
 
 EMA_UPDATES_KEY = "ema_updates"
 WARMUP_STEPS = 10  # the decay ramps as (1 + n) / (WARMUP_STEPS + n) up to ``decay``
+PAST_WARMUP = 1 << 30  # update count given to an average saved without one: the ramp is long over
 
 
 class WeightAverage:
     """Shadow copy of a model's floating-point state (parameters and buffers), ``decay`` in (0, 1).
 
-    The n-th update uses min(decay, (1 + n) / (10 + n)): a short run (a few hundred steps of stage 2 or 3)
+    The n-th update uses min(decay, (1 + n) / (WARMUP_STEPS + n)): a short run (a few hundred steps of stage 2 or 3)
     then averages its recent weights instead of staying near the weights it started from, which at 0.999
     would still hold 60 % of the average after 500 steps."""
 
@@ -63,7 +64,7 @@ class WeightAverage:
             if v.shape != self.shadow[k].shape:
                 raise ValueError(f"weight average {k}: shape {tuple(v.shape)}, model {tuple(self.shadow[k].shape)}")
             self.shadow[k].copy_(v)
-        self.updates = updates if updates is not None else 1 << 30
+        self.updates = updates if updates is not None else PAST_WARMUP
 
 
 def checkpoint_weights(ck: dict, averaged: bool = True) -> dict[str, torch.Tensor]:
