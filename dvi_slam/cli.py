@@ -28,14 +28,19 @@ def _resolution(s: str) -> tuple[int, int]:
     return w, h
 
 
+DEFAULT_SYNTH_DURATION_S = 30.0
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from dvi_common.synth.asl_writer import write_asl
     from dvi_common.synth.generator import SynthConfig
 
-    if args.width <= 0 or args.height <= 0 or args.duration <= 0:
+    if args.width <= 0 or args.height <= 0 or (args.duration is not None and args.duration <= 0):
         raise DataError("width, height and duration must be positive")
-    cfg = SynthConfig(seed=args.seed, duration=args.duration, motion=args.motion, stereo=args.stereo,
-                      width=args.width, height=args.height)
+    # a replay runs the whole recording unless told otherwise; a random flight lasts the default
+    duration = args.duration if args.duration is not None or args.replay else DEFAULT_SYNTH_DURATION_S
+    cfg = SynthConfig(seed=args.seed, duration=duration, motion=args.motion, stereo=args.stereo,
+                      width=args.width, height=args.height, replay=args.replay, replay_camera=args.replay_camera)
     mav0 = write_asl(cfg, args.out, workers=args.workers, progress=not args.quiet)
     print(f"wrote {mav0}")
     return 0
@@ -294,8 +299,15 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="generate a synthetic visual-inertial sequence (EuRoC ASL + depth)")
     s.add_argument("out", help="output folder (mav0/ is created inside)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--duration", type=float, default=30.0, help="seconds")
+    s.add_argument("--duration", type=float, default=None,
+                   help=f"seconds (default {DEFAULT_SYNTH_DURATION_S:g}; a replay: the whole recording)")
     s.add_argument("--motion", choices=["slow", "fast"], default="slow")
+    s.add_argument("--replay", default=None, metavar="RECORDING",
+                   help="fly a recorded trajectory instead: an ASL folder with imu0 and ground truth (e.g. "
+                        "../shared/data/euroc_MH_03_imu_gt); its real IMU is written, the images are rendered "
+                        "in a random room around the flight (--seed)")
+    s.add_argument("--replay-camera", default=None, metavar="SENSOR_YAML",
+                   help="cam0 sensor.yaml of the recording's rig when the recording has no cam0 folder")
     s.add_argument("--stereo", action="store_true", help="also render cam1")
     s.add_argument("--width", type=int, default=376)
     s.add_argument("--height", type=int, default=240)

@@ -4,7 +4,10 @@ For held-out synthetic clips, the update operator iterates with the state held a
 grid inverse depths); the DBA then solves from the training initialisation on those targets and weights,
 held fixed. Compared with the normal loop (network + DBA from the initialisation), this separates the two
 failure modes: a poor fixed point (the network's targets at the truth are off) from poor convergence (the
-loop does not reach that fixed point). Writes JSON with per-clip errors.
+loop does not reach that fixed point). The same targets are also solved from the truth (whether the optimum
+itself is off, or only the convergence from the initialisation), and the mean w^r is reported on the points
+that are seen in the edge's target frame and on those that are not (occluded or out of view). Writes JSON
+with per-clip errors.
 
     python launch_scripts/bench_fixed_point.py --weights checkpoints/stage1/last.pt --clips 12
 """
@@ -28,11 +31,22 @@ from frontend.train.trainer import load_model
 SOLVE_STEPS = 30  # DBA steps on the fixed targets (converged well before this on every clip tried)
 
 
+def truth_disps(c) -> torch.Tensor:
+    """Ground-truth grid inverse depths (N,h,w), the initial value where there is none (sky)."""
+    return torch.where(c.disps_gt > 0, c.disps_gt, torch.full_like(c.disps_gt, DISP_INIT))
+
+
 def targets_at_truth(model, c, iters: int):
     """Targets (E,h,w,2) and weights (E,h,w,2) after ``iters`` operator iterations at the ground-truth state."""
-    disps = torch.where(c.disps_gt > 0, c.disps_gt, torch.full_like(c.disps_gt, DISP_INIT))
-    coords1, _ = projective_transform(c.G_gt, disps, grid_intrinsics(c.intr), c.ii, c.jj)
+    coords1, _ = projective_transform(c.G_gt, truth_disps(c), grid_intrinsics(c.intr), c.ii, c.jj)
     return held_revisions(model, c.images, c.ii, c.jj, coords1, iters)[-1]
+
+
+def solve_fixed(c, G, disps, target, weight, fixed_poses: int) -> torch.Tensor:
+    """Poses (N,4,4) after ``SOLVE_STEPS`` DBA steps from (G, disps) on targets and weights held fixed."""
+    for _ in range(SOLVE_STEPS):
+        G, disps = dba_step(G, disps, grid_intrinsics(c.intr), c.ii, c.jj, fixed_poses, target, weight)
+    return G
 
 
 def main() -> None:
@@ -49,19 +63,26 @@ def main() -> None:
     with torch.no_grad():
         for c in synthetic_clips(s):
             target, weight = targets_at_truth(model, c, s.iters)
-            G, d = c.G0, c.disps0
-            for _ in range(SOLVE_STEPS):
-                G, d = dba_step(G, d, grid_intrinsics(c.intr), c.ii, c.jj, s.fixed_poses, target, weight)
+            G = solve_fixed(c, c.G0, c.disps0, target, weight, s.fixed_poses)
+            # the same targets solved from the truth: whether the optimum itself, not convergence, is off
+            G_truth = solve_fixed(c, c.G_gt, truth_disps(c), target, weight, s.fixed_poses)
+            seen = c.valid_gt > 0
+            w_mean = weight.mean(-1)
             loop = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.fixed_poses, s.iters).states[-1]
             rows.append({"pose_err_init": float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)),
                          "pose_err_loop": float(free_pose_translation_error(loop.G, c.G_gt, s.fixed_poses)),
                          "pose_err_fixed_point": float(free_pose_translation_error(G, c.G_gt, s.fixed_poses)),
+                         "pose_err_fixed_point_from_truth": float(free_pose_translation_error(G_truth, c.G_gt,
+                                                                                              s.fixed_poses)),
+                         # mean w^r where the point is occluded or leaves the view, against where it is seen
+                         "weight_unseen": float(w_mean[~seen].mean()) if bool((~seen).any()) else float("nan"),
+                         "weight_seen": float(w_mean[seen].mean()),
                          "target_epe_at_truth_grid_px": float(flow_epe(target, c.coords_gt, c.valid_gt)),
                          "target_epe_loop_grid_px": float(flow_epe(loop.target, c.coords_gt, c.valid_gt))})
     keys = rows[0].keys()
     out = {"weights": args.weights, "step": ck.get("step"), "clips": len(rows),
-           "mean": {k: float(np.mean([r[k] for r in rows])) for k in keys},
-           "median": {k: float(np.median([r[k] for r in rows])) for k in keys}, "per_clip": rows}
+           "mean": {k: float(np.nanmean([r[k] for r in rows])) for k in keys},
+           "median": {k: float(np.nanmedian([r[k] for r in rows])) for k in keys}, "per_clip": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     for k in keys:

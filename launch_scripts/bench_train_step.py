@@ -1,5 +1,7 @@
 """Benchmark: seconds per training step of the default (CPU) model, forward + backward + optimiser.
 
+Also the median of each phase (clip generation, forward, backward, optimiser).
+
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
        [--threads 2] [--stage 1] [--autocast off|bf16] [--out logs/bench_train_step.json]
 The first two steps (allocation warm-up) are excluded from the median.
@@ -37,7 +39,7 @@ def main() -> None:
     net_d, train_d = load_config_file(args.config)
     cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
                              autocast=args.autocast, validate_every=0)  # the step alone, no validation clips
-    times = []
+    times, phases = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(tmp, cfg, net_config_from(net_d))
         for _ in range(args.steps + WARMUP_STEPS):
@@ -45,12 +47,16 @@ def main() -> None:
             tr.train_step()
             tr.step += 1
             times.append(time.perf_counter() - t0)
+            phases.append(dict(tr.phase_seconds))
     steady = times[WARMUP_STEPS:]
+    phase_median = {k: round(statistics.median(p[k] for p in phases[WARMUP_STEPS:] if k in p), 3)
+                    for k in ("data", "forward", "backward", "optimiser")}
     res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "threads": args.threads,
            "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
            "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
-           "max_s": round(max(steady), 3), "steps": len(steady), "date": time.strftime("%Y-%m-%d")}
+           "max_s": round(max(steady), 3), "phase_median_s": phase_median, "steps": len(steady),
+           "date": time.strftime("%Y-%m-%d")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res))

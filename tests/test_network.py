@@ -115,6 +115,8 @@ def test_stage3_step_trains_only_imu_confidence(tmp_path):
     assert np.isfinite(m["loss"])
     changed = {k for k, v in tr.model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith("update.w_u") for k in changed), changed
+    assert set(tr.phase_seconds) == {"data", "forward", "backward", "optimiser"}
+    assert all(v > 0 for v in tr.phase_seconds.values())
 
 
 def test_eval_clips_reports_errors_for_each_mode():
@@ -278,5 +280,6 @@ def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
     d = json.loads(out.read_text())
     assert d["clips"] == 2 and len(d["per_clip"]) == 2
     for row in d["per_clip"]:
-        assert all(np.isfinite(v) for v in row.values())
+        assert all(np.isfinite(v) for k, v in row.items() if k != "weight_unseen")  # NaN if every point is seen
         assert row["pose_err_init"] > 0 and row["target_epe_at_truth_grid_px"] >= 0
+        assert row["pose_err_fixed_point_from_truth"] >= 0 and 0 < row["weight_seen"] < 1

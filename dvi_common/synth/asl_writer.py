@@ -105,8 +105,10 @@ def write_asl(config: SynthConfig, out: str | Path, workers: int | None = None, 
                  "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n")
         for t, g, a in zip(imu.t, imu.gyro, imu.accel):
             fh.write(f"{_ns(t)},{g[0]:.12g},{g[1]:.12g},{g[2]:.12g},{a[0]:.12g},{a[1]:.12g},{a[2]:.12g}\n")
-    noise = config.imu_noise
-    imu_yaml = {"sensor_type": "imu", "comment": "dvi-slam synthetic IMU (body frame)",
+    rec = world.recording
+    noise = config.imu_noise if rec is None else rec.imu_noise
+    imu_yaml = {"sensor_type": "imu", "comment": "dvi-slam synthetic IMU (body frame)" if rec is None else
+                f"recorded IMU of {config.replay} (body frame)",
                 "T_BS": _T_BS_yaml(np.eye(4)), "rate_hz": config.imu_rate_hz}
     if noise is not None:
         imu_yaml.update({"gyroscope_noise_density": noise.gyro_noise_density,
@@ -115,20 +117,10 @@ def write_asl(config: SynthConfig, out: str | Path, workers: int | None = None, 
                          "accelerometer_random_walk": noise.accel_random_walk})
     _write_yaml(mav0 / "imu0" / "sensor.yaml", imu_yaml)
 
-    T_wb = world.body_pose(imu.t)
-    vel = world.trajectory.position(world.local_time(imu.t), order=1)
-    q = R_to_quat(T_wb[:, :3, :3])
-    with open(mav0 / "state_groundtruth_estimate0" / "data.csv", "w") as fh:
-        fh.write("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], "
-                 "q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
-                 "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], "
-                 "b_a_RS_S_z [m s^-2]\n")
-        for i, t in enumerate(imu.t):
-            row = [*T_wb[i, :3, 3], q[i, 3], q[i, 0], q[i, 1], q[i, 2], *vel[i], *bg[i], *ba[i]]
-            fh.write(f"{_ns(t)}," + ",".join(f"{v:.12g}" for v in row) + "\n")
-    _write_yaml(mav0 / "state_groundtruth_estimate0" / "sensor.yaml", {
-        "sensor_type": "visual-inertial", "comment": "exact synthetic body (IMU) state",
-        "T_BS": _T_BS_yaml(np.eye(4))})
+    if rec is not None:
+        _write_replayed_ground_truth(world, mav0 / "state_groundtruth_estimate0")
+    else:
+        _write_ground_truth(world, imu.t, bg, ba, mav0 / "state_groundtruth_estimate0")
     (mav0 / "body.yaml").write_text("%YAML:1.0\ncomment: dvi-slam synthetic rig, body = IMU\n")
     cfg = asdict(config)
     cfg["imu_noise"] = None if noise is None else asdict(noise)
@@ -150,3 +142,35 @@ def write_asl(config: SynthConfig, out: str | Path, workers: int | None = None, 
     bar.close()
     log.info("wrote %d frames to %s", len(ft), mav0)
     return mav0
+
+
+def _write_ground_truth(world: SyntheticWorld, t: np.ndarray, bg: np.ndarray, ba: np.ndarray, d: Path) -> None:
+    """EuRoC ground-truth table (pose, velocity, biases) of the synthetic body at times ``t`` (N,)."""
+    T_wb = world.body_pose(t)
+    vel = world.trajectory.position(world.local_time(t), order=1)
+    q = R_to_quat(T_wb[:, :3, :3])
+    with open(d / "data.csv", "w") as fh:
+        fh.write("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], "
+                 "q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
+                 "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], "
+                 "b_a_RS_S_z [m s^-2]\n")
+        for i, ti in enumerate(t):
+            row = [*T_wb[i, :3, 3], q[i, 3], q[i, 0], q[i, 1], q[i, 2], *vel[i], *bg[i], *ba[i]]
+            fh.write(f"{_ns(ti)}," + ",".join(f"{v:.12g}" for v in row) + "\n")
+    _write_yaml(d / "sensor.yaml", {"sensor_type": "visual-inertial", "comment": "exact synthetic body (IMU) state",
+                                    "T_BS": _T_BS_yaml(np.eye(4))})
+
+
+def _write_replayed_ground_truth(world: SyntheticWorld, d: Path) -> None:
+    """A replay's ground truth: the recorded body poses (TUM format, their own sample times) in the room
+    frame; velocities and biases are left out (the recording's biases are unknown)."""
+    traj = world.trajectory
+    T_wb = traj.pose(traj.t)
+    q = R_to_quat(T_wb[:, :3, :3])
+    with open(d / "groundtruth_tum.txt", "w") as fh:
+        fh.write("# timestamp(s) tx ty tz qx qy qz qw\n")
+        for i, ti in enumerate(traj.t):
+            fh.write(f"{ti:.9f} " + " ".join(f"{v:.9g}" for v in (*T_wb[i, :3, 3], *q[i])) + "\n")
+    _write_yaml(d / "sensor.yaml", {"sensor_type": "visual-inertial", "T_BS": _T_BS_yaml(np.eye(4)),
+                                    "comment": f"recorded body pose of {world.config.replay}, moved into the room "
+                                               f"frame by {[-float(v) for v in world.recording.offset]} m"})

@@ -49,7 +49,7 @@ class SynthConfig:
     """What to generate. Defaults: 20 Hz camera, 200 Hz IMU with EuRoC noise."""
 
     seed: int = 0
-    duration: float = 30.0
+    duration: float | None = 30.0  # seconds; None only for a replay (the whole recording)
     motion: str = "slow"
     stereo: bool = False
     width: int = 376
@@ -61,17 +61,20 @@ class SynthConfig:
     texture_seed: int = 0
     blur_sigma: float = 0.0  # Gaussian blur (pixels) of the radiance before sensor noise (optics, motion)
     exposure_jitter: float = 0.0  # std of a per-frame relative gain (auto-exposure flicker)
+    replay: str | None = None  # a recorded flight (ASL folder with imu0 + ground truth) instead of a random one
+    replay_camera: str | None = None  # cam0 sensor.yaml of the recording's rig, when the recording has none
 
 
 def _streams(seed: int) -> dict[str, np.random.SeedSequence]:
     return dict(zip(_STREAMS, np.random.SeedSequence(seed).spawn(len(_STREAMS))))
 
 
-def rig_cameras(width: int, height: int, stereo: bool) -> list[PinholeCamera]:
-    """Ideal (undistorted, rectified) cameras of the synthetic rig."""
+def rig_cameras(width: int, height: int, stereo: bool, T_bc0: np.ndarray | None = None) -> list[PinholeCamera]:
+    """Ideal (undistorted, rectified) cameras of the synthetic rig; ``T_bc0`` (4,4) overrides cam0's
+    body-from-camera (a replayed recording's rig)."""
     f = HFOV_FOCAL_RATIO * width
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
-    T_bc0 = make_T(R_BODY_CAM, T_BODY_CAM0_OFFSET)
+    T_bc0 = make_T(R_BODY_CAM, T_BODY_CAM0_OFFSET) if T_bc0 is None else T_bc0
     cams = [PinholeCamera("cam0", width, height, f, f, cx, cy, np.zeros(4), T_bc0)]
     if stereo:
         T_bc1 = T_bc0 @ make_T(np.eye(3), [STEREO_BASELINE_M, 0.0, 0.0])
@@ -82,24 +85,41 @@ def rig_cameras(width: int, height: int, stereo: bool) -> list[PinholeCamera]:
 class SyntheticWorld:
     """Scene + trajectory + rig for one seed; renders frames on demand.
 
+    With ``config.replay`` the trajectory, camera times, IMU and cam0 extrinsic are those of a recorded
+    flight (:mod:`.replay`) and the seed draws only the room around it.
+
     Attributes:
-        config, scene, trajectory, cameras, bank; exposure: per-sequence gain.
+        config, scene, trajectory, cameras, bank; exposure: per-sequence gain; recording (replay only).
     """
 
     def __init__(self, config: SynthConfig):
         self.config = config
         s = _streams(config.seed)
         self.bank: TextureBank = build_texture_bank(config.texture_seed)
-        self.trajectory = SmoothTrajectory(np.random.default_rng(s["trajectory"]), config.motion,
-                                           max_radius=FLIGHT_RADIUS_M)
-        self.scene: Scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M)
-        self.cameras = rig_cameras(config.width, config.height, config.stereo)
+        self.recording = None
+        self._t0 = START_TIME_NS * 1e-9  # trajectory time zero (absolute s)
+        if config.replay:
+            from .replay import load_recording
+
+            rec = self.recording = load_recording(config.replay, config.replay_camera, config.duration)
+            self.trajectory = rec.trajectory  # already on absolute times
+            self._t0 = 0.0
+            self.scene: Scene = random_scene(np.random.default_rng(s["scene"]), self.bank, rec.flight_radius,
+                                             rec.flight_z)
+            self.cameras = rig_cameras(config.width, config.height, config.stereo, rec.T_bc)
+        else:
+            self.trajectory = SmoothTrajectory(np.random.default_rng(s["trajectory"]), config.motion,
+                                               max_radius=FLIGHT_RADIUS_M)
+            self.scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M)
+            self.cameras = rig_cameras(config.width, config.height, config.stereo)
         self.exposure = float(np.random.default_rng(s["exposure"]).uniform(0.75, 1.25))
         self._image_seed = s["image"]
         self._rays = pixel_rays(config.width, config.height, self.cameras[0].K)
 
     def frame_times(self) -> np.ndarray:
-        """(F,) camera timestamps (s), on the IMU clock grid."""
+        """(F,) camera timestamps (s), on the IMU clock grid (a replay: the recorded ones)."""
+        if self.recording is not None:
+            return self.recording.frame_times.copy()
         c = self.config
         n = int(np.floor(c.duration * c.camera_rate_hz + 1e-9)) + 1
         return START_TIME_NS * 1e-9 + np.arange(n) / c.camera_rate_hz
@@ -111,14 +131,22 @@ class SyntheticWorld:
 
     def local_time(self, t: np.ndarray) -> np.ndarray:
         """Seconds since the trajectory origin for absolute times ``t``."""
-        return np.asarray(t) - START_TIME_NS * 1e-9
+        return np.asarray(t) - self._t0
 
     def body_pose(self, t: np.ndarray) -> np.ndarray:
         """(N,4,4) ``T_wb`` at absolute times ``t``."""
         return self.trajectory.pose(self.local_time(t))
 
     def imu(self, noisy: bool = True) -> tuple[ImuData, np.ndarray, np.ndarray]:
-        """IMU over the whole sequence and the true biases; ``noisy=False`` gives exact measurements."""
+        """IMU over the whole sequence and the true biases; ``noisy=False`` gives exact measurements.
+
+        A replay returns the recorded IMU, whose biases are unknown (NaN), and cannot be exact."""
+        if self.recording is not None:
+            if not noisy:
+                raise ValueError("a replayed recording has only its real (noisy) IMU")
+            imu = self.recording.imu
+            unknown = np.full((len(imu), 3), np.nan)
+            return ImuData(imu.t.copy(), imu.gyro.copy(), imu.accel.copy(), list(imu.gaps)), unknown, unknown.copy()
         t = self.imu_times()
         rng = np.random.default_rng(_streams(self.config.seed)["imu"])
         data, bg, ba = simulate_imu(self.trajectory, self.local_time(t),

@@ -71,6 +71,7 @@ def random_scene(rng: np.random.Generator, bank: TextureBank, flight_radius: flo
     hx = inner + rng.uniform(1.2, 3.0)
     hy = inner + rng.uniform(1.2, 3.0)
     hz = rng.uniform(1.35, 1.8)
+    hz = max(hz, 0.5 * (flight_z[1] + OBJECT_CLEARANCE_M))  # a tall flight (a replay) raises the ceiling
     centers = [np.array([0.0, 0.0, hz])]
     halves = [np.array([hx, hy, hz])]
     rots = [np.eye(3)]

@@ -218,6 +218,7 @@ class Trainer:
         # ``steps``), so resuming needs no scheduler state and a changed ``--steps`` is honoured
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, self.cfg.steps))
         self.step = 0
+        self.phase_seconds: dict[str, float] = {}  # of the last train_step: data, forward, backward, optimiser
         if ck_path.is_file():
             self.model.load_state_dict(upgrade_state_dict(ck["model"]))
             self.opt.load_state_dict(ck["optimizer"])
@@ -304,8 +305,11 @@ class Trainer:
         return clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app, weights)
 
     def train_step(self) -> dict:
+        """One optimiser step on this rank's clip; returns the loss and the loss terms. Wall seconds of its
+        phases (data, forward, backward, optimiser) are left in :attr:`phase_seconds`."""
         c = self.cfg
         vi = c.stage == 3
+        t_data = time.perf_counter()
         if self.sampler is not None:
             clip = self.sampler.clip(self.clip_seed(), self.n_fixed(), with_imu=vi)
         else:
@@ -313,7 +317,10 @@ class Trainer:
                                   with_imu=vi)
         clip = clip.to(self.device)
         self.model.train()
+        t_forward = time.perf_counter()
         loss, metrics = self.forward(clip)
+        t_backward = time.perf_counter()
+        self.phase_seconds = {"data": t_forward - t_data, "forward": t_backward - t_forward}
         self.opt.zero_grad(set_to_none=True)
         if not all_finite(loss, self.dist):
             log.warning("step %d: non-finite loss, skipped", self.step)
@@ -322,11 +329,13 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
             return {"loss": float("nan"), **metrics}
         loss.backward()
+        t_opt = time.perf_counter()
         torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
         self.opt.step()
         self.sched.step()
         if self.ema is not None:
             self.ema.update(self.model)
+        self.phase_seconds.update(backward=t_opt - t_backward, optimiser=time.perf_counter() - t_opt)
         return {"loss": float(loss.detach()), **metrics}
 
     def _save(self) -> None:
