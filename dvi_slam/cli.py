@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import logging
 import signal
 import sys
@@ -28,17 +29,15 @@ def _resolution(s: str) -> tuple[int, int]:
     return w, h
 
 
-DEFAULT_SYNTH_DURATION_S = 30.0
-
-
 def cmd_synth(args: argparse.Namespace) -> int:
     from dvi_common.synth.asl_writer import write_asl
-    from dvi_common.synth.generator import SynthConfig
+    from dvi_common.synth.generator import DEFAULT_DURATION_S, SynthConfig
 
-    if args.width <= 0 or args.height <= 0 or (args.duration is not None and args.duration <= 0):
+    if args.width <= 0 or args.height <= 0 or (args.duration is not None
+                                                and not (math.isfinite(args.duration) and args.duration > 0)):
         raise DataError("width, height and duration must be positive")
     # a replay runs the whole recording unless told otherwise; a random flight lasts the default
-    duration = args.duration if args.duration is not None or args.replay else DEFAULT_SYNTH_DURATION_S
+    duration = args.duration if args.duration is not None or args.replay else DEFAULT_DURATION_S
     cfg = SynthConfig(seed=args.seed, duration=duration, motion=args.motion, stereo=args.stereo,
                       width=args.width, height=args.height, replay=args.replay, replay_camera=args.replay_camera)
     mav0 = write_asl(cfg, args.out, workers=args.workers, progress=not args.quiet)
@@ -300,12 +299,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out", help="output folder (mav0/ is created inside)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--duration", type=float, default=None,
-                   help=f"seconds (default {DEFAULT_SYNTH_DURATION_S:g}; a replay: the whole recording)")
-    s.add_argument("--motion", choices=["slow", "fast"], default="slow")
+                   help="seconds (default 30; a replay: the whole recording)")
+    s.add_argument("--motion", choices=["slow", "fast"], default="slow", help="random flights only")
     s.add_argument("--replay", default=None, metavar="RECORDING",
                    help="fly a recorded trajectory instead: an ASL folder with imu0 and ground truth (e.g. "
                         "../shared/data/euroc_MH_03_imu_gt); its real IMU is written, the images are rendered "
-                        "in a random room around the flight (--seed)")
+                        "in a random room around the flight (--seed); --stereo adds our synthetic cam1 "
+                        "(0.11 m baseline), not the recording's")
     s.add_argument("--replay-camera", default=None, metavar="SENSOR_YAML",
                    help="cam0 sensor.yaml of the recording's rig when the recording has no cam0 folder")
     s.add_argument("--stereo", action="store_true", help="also render cam1")

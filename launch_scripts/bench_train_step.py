@@ -49,8 +49,10 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
             phases.append(dict(tr.phase_seconds))
     steady = times[WARMUP_STEPS:]
-    phase_median = {k: round(statistics.median(p[k] for p in phases[WARMUP_STEPS:] if k in p), 3)
-                    for k in ("data", "forward", "backward", "optimiser")}
+    phase_median = {}
+    for k in ("data", "forward", "backward", "optimiser"):
+        vals = [p[k] for p in phases[WARMUP_STEPS:] if k in p]  # a skipped (non-finite) step has no backward
+        phase_median[k] = round(statistics.median(vals), 3) if vals else None
     res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "threads": args.threads,
            "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
            "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,

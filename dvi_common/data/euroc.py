@@ -65,6 +65,12 @@ def load_euroc_yaml(path: Path) -> dict:
     return data
 
 
+def read_T_BS(path: str | Path) -> np.ndarray:
+    """The (4,4) ``T_BS`` (body-from-sensor) of an EuRoC ``sensor.yaml``; the identity when it has none."""
+    path = Path(path)
+    return _T_BS(load_euroc_yaml(path), path)
+
+
 def _T_BS(cfg: dict, path: Path) -> np.ndarray:
     tbs = cfg.get("T_BS")
     if tbs is None:
@@ -146,6 +152,11 @@ class EurocSequence(Sequence):
         for g0, g1 in gaps:
             log.warning("%s: IMU gap of %.3f s after t=%.6f", tab.path, g1 - g0, g0)
         self.imu = ImuData(t, v[:, 1:4].copy(), v[:, 4:7].copy(), gaps)
+
+    @property
+    def T_B_imu(self) -> np.ndarray:
+        """(4,4) body-from-IMU of ``imu0/sensor.yaml`` (the identity in EuRoC, where body = IMU)."""
+        return self._T_B_imu.copy()
 
     def _camera_stamps(self, name: str) -> tuple[np.ndarray, list[Path]]:
         """Timestamps and image paths of camera ``name`` whose image file exists."""

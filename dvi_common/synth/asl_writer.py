@@ -17,7 +17,9 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from ..data.types import Trajectory
 from ..geometry import R_to_quat
+from ..trajectory_io import write_tum
 from .generator import SynthConfig, SyntheticWorld
 
 log = logging.getLogger(__name__)
@@ -26,6 +28,9 @@ DEPTH_SCALE = 1000.0
 """depth0 PNG value per metre (16-bit, so depths up to 65.5 m)."""
 PNG_COMPRESSION = 1  # fast; the images are small anyway
 FRAMES_PER_TASK = 8
+SYNTH_IMU_FORMAT = ".12g"
+RECORDED_IMU_FORMAT = ".17g"  # a replay writes the recorded IMU values back exactly (float64 round trip)
+GT_TABLE, GT_TUM = "data.csv", "groundtruth_tum.txt"  # ground-truth files: synthetic, replayed
 
 
 def _ns(t: float) -> int:
@@ -100,16 +105,18 @@ def write_asl(config: SynthConfig, out: str | Path, workers: int | None = None, 
         "camera": "cam0", "depth_scale": DEPTH_SCALE})
 
     imu, bg, ba = world.imu(noisy=True)
+    rec = world.recording
+    fmt = SYNTH_IMU_FORMAT if rec is None else RECORDED_IMU_FORMAT
     with open(mav0 / "imu0" / "data.csv", "w") as fh:
         fh.write("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
                  "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n")
         for t, g, a in zip(imu.t, imu.gyro, imu.accel):
-            fh.write(f"{_ns(t)},{g[0]:.12g},{g[1]:.12g},{g[2]:.12g},{a[0]:.12g},{a[1]:.12g},{a[2]:.12g}\n")
-    rec = world.recording
+            fh.write(f"{_ns(t)}," + ",".join(format(float(v), fmt) for v in (*g, *a)) + "\n")
     noise = config.imu_noise if rec is None else rec.imu_noise
+    rate = config.imu_rate_hz if rec is None or rec.imu_noise is None else rec.imu_noise.rate_hz
     imu_yaml = {"sensor_type": "imu", "comment": "dvi-slam synthetic IMU (body frame)" if rec is None else
                 f"recorded IMU of {config.replay} (body frame)",
-                "T_BS": _T_BS_yaml(np.eye(4)), "rate_hz": config.imu_rate_hz}
+                "T_BS": _T_BS_yaml(np.eye(4)), "rate_hz": rate}
     if noise is not None:
         imu_yaml.update({"gyroscope_noise_density": noise.gyro_noise_density,
                          "gyroscope_random_walk": noise.gyro_random_walk,
@@ -117,10 +124,13 @@ def write_asl(config: SynthConfig, out: str | Path, workers: int | None = None, 
                          "accelerometer_random_walk": noise.accel_random_walk})
     _write_yaml(mav0 / "imu0" / "sensor.yaml", imu_yaml)
 
+    gt_dir = mav0 / "state_groundtruth_estimate0"
+    for stale in (GT_TABLE, GT_TUM):  # the reader prefers the table: an old one must not outlive a rewrite
+        (gt_dir / stale).unlink(missing_ok=True)
     if rec is not None:
-        _write_replayed_ground_truth(world, mav0 / "state_groundtruth_estimate0")
+        _write_replayed_ground_truth(world, gt_dir)
     else:
-        _write_ground_truth(world, imu.t, bg, ba, mav0 / "state_groundtruth_estimate0")
+        _write_ground_truth(world, imu.t, bg, ba, gt_dir)
     (mav0 / "body.yaml").write_text("%YAML:1.0\ncomment: dvi-slam synthetic rig, body = IMU\n")
     cfg = asdict(config)
     cfg["imu_noise"] = None if noise is None else asdict(noise)
@@ -149,7 +159,7 @@ def _write_ground_truth(world: SyntheticWorld, t: np.ndarray, bg: np.ndarray, ba
     T_wb = world.body_pose(t)
     vel = world.trajectory.position(world.local_time(t), order=1)
     q = R_to_quat(T_wb[:, :3, :3])
-    with open(d / "data.csv", "w") as fh:
+    with open(d / GT_TABLE, "w") as fh:
         fh.write("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], "
                  "q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
                  "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], "
@@ -165,12 +175,8 @@ def _write_replayed_ground_truth(world: SyntheticWorld, d: Path) -> None:
     """A replay's ground truth: the recorded body poses (TUM format, their own sample times) in the room
     frame; velocities and biases are left out (the recording's biases are unknown)."""
     traj = world.trajectory
-    T_wb = traj.pose(traj.t)
-    q = R_to_quat(T_wb[:, :3, :3])
-    with open(d / "groundtruth_tum.txt", "w") as fh:
-        fh.write("# timestamp(s) tx ty tz qx qy qz qw\n")
-        for i, ti in enumerate(traj.t):
-            fh.write(f"{ti:.9f} " + " ".join(f"{v:.9g}" for v in (*T_wb[i, :3, 3], *q[i])) + "\n")
+    write_tum(d / GT_TUM, Trajectory(traj.t.copy(), traj.pose(traj.t)))
+    shift = ", ".join(f"{-v:.6f}" for v in world.recording.offset)
     _write_yaml(d / "sensor.yaml", {"sensor_type": "visual-inertial", "T_BS": _T_BS_yaml(np.eye(4)),
                                     "comment": f"recorded body pose of {world.config.replay}, moved into the room "
-                                               f"frame by {[-float(v) for v in world.recording.offset]} m"})
+                                               f"frame by [{shift}] m"})

@@ -16,6 +16,7 @@ from ..data.types import EUROC_IMU_NOISE, ImuData, ImuNoise, PinholeCamera
 from ..geometry import make_T
 from .imu import simulate_imu
 from .render import pixel_rays, render
+from .replay import load_recording
 from .scene import Scene, random_scene
 from .textures import TextureBank, build_texture_bank
 from .trajectory import SmoothTrajectory
@@ -42,6 +43,7 @@ CLIP_EXPOSURE_JITTER_MAX = 0.08
 EXPOSURE_STREAM = 1_000  # spawn key of the per-frame gain stream (camera streams use 0, 1)
 FLOW_PAIR_MAX_FACTOR = 2.0  # no consecutive pair may move more than this times the target flow
 _STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
+DEFAULT_DURATION_S = 30.0
 
 
 @dataclass
@@ -49,7 +51,7 @@ class SynthConfig:
     """What to generate. Defaults: 20 Hz camera, 200 Hz IMU with EuRoC noise."""
 
     seed: int = 0
-    duration: float | None = 30.0  # seconds; None only for a replay (the whole recording)
+    duration: float | None = DEFAULT_DURATION_S  # seconds; None only for a replay (the whole recording)
     motion: str = "slow"
     stereo: bool = False
     width: int = 376
@@ -99,8 +101,6 @@ class SyntheticWorld:
         self.recording = None
         self._t0 = START_TIME_NS * 1e-9  # trajectory time zero (absolute s)
         if config.replay:
-            from .replay import load_recording
-
             rec = self.recording = load_recording(config.replay, config.replay_camera, config.duration)
             self.trajectory = rec.trajectory  # already on absolute times
             self._t0 = 0.0
@@ -108,6 +108,8 @@ class SyntheticWorld:
                                              rec.flight_z)
             self.cameras = rig_cameras(config.width, config.height, config.stereo, rec.T_bc)
         else:
+            if config.duration is None:
+                raise ValueError("a synthetic flight needs a duration (None is for a replay only)")
             self.trajectory = SmoothTrajectory(np.random.default_rng(s["trajectory"]), config.motion,
                                                max_radius=FLIGHT_RADIUS_M)
             self.scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M)
@@ -125,6 +127,9 @@ class SyntheticWorld:
         return START_TIME_NS * 1e-9 + np.arange(n) / c.camera_rate_hz
 
     def imu_times(self) -> np.ndarray:
+        """(M,) IMU sample times (s) (a replay: the recorded ones)."""
+        if self.recording is not None:
+            return self.recording.imu.t.copy()
         c = self.config
         n = int(np.floor(c.duration * c.imu_rate_hz + 1e-9)) + 1
         return START_TIME_NS * 1e-9 + np.arange(n) / c.imu_rate_hz

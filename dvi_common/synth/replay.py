@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..data.euroc import EurocSequence, _T_BS, load_euroc_yaml
+from ..data.euroc import EurocOptions, EurocSequence, read_T_BS
+from ..data.tables import check_increasing, ns_to_s, read_table
 from ..data.types import ImuData, ImuNoise, Trajectory
 from ..errors import DataError
 from ..geometry import make_T
@@ -25,14 +26,20 @@ from ..geometry import make_T
 FLOOR_CLEARANCE_M = 0.25
 """Height of the flight's lowest body position above the synthetic floor (a MAV standing on the ground)."""
 MIN_FLIGHT_RADIUS_M = 1.0  # a hovering recording still gets a room of ordinary size
-IMU_MARGIN_S = 0.1  # IMU kept beyond the first and last frame, for preintegration up to the frame edges
+MARGIN_S = 0.1  # IMU and ground truth kept beyond the first and last frame (preintegration to the edges)
+MAX_GT_GAP_S = 0.05
+"""Longest ground-truth gap the frames may fall into: interpolating across more would invent motion that
+the recorded IMU contradicts (EuRoC's ground truth is at 200 Hz)."""
 
 
 class RecordedTrajectory:
     """Body poses interpolated from ground-truth samples: positions linearly, rotations by slerp.
 
+    Only poses: the replay writes the recorded IMU, so no derivatives are needed (and a recorded ground
+    truth's finite differences are noisy).
+
     Args:
-        gt: ``T_wb`` samples (world frame of the room) with increasing times.
+        gt: ``T_wb`` samples (world frame of the room) with increasing times (absolute s).
     """
 
     def __init__(self, gt: Trajectory):
@@ -41,23 +48,18 @@ class RecordedTrajectory:
         self.t = np.asarray(gt.t, dtype=np.float64)
         self.p = gt.T[:, :3, 3].copy()
         self._slerp = Slerp(self.t, Rotation.from_matrix(gt.T[:, :3, :3]))
-        # world-frame velocity by central differences of the samples (one-sided at the ends)
-        self._v = np.gradient(self.p, self.t, axis=0)
 
     def _check(self, t: np.ndarray) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        if t.min() < self.t[0] - 1e-9 or t.max() > self.t[-1] + 1e-9:
+        if t.min() < self.t[0] or t.max() > self.t[-1]:
             raise DataError(f"times {t.min():.3f}-{t.max():.3f} s outside the ground truth "
                             f"({self.t[0]:.3f}-{self.t[-1]:.3f} s)")
-        return np.clip(t, self.t[0], self.t[-1])
+        return t
 
-    def position(self, t: np.ndarray, order: int = 0) -> np.ndarray:
-        """(N,3) world position (order 0) or velocity (order 1) of the body at times ``t`` (s)."""
+    def position(self, t: np.ndarray) -> np.ndarray:
+        """(N,3) world position of the body at times ``t`` (s)."""
         t = self._check(t)
-        src = {0: self.p, 1: self._v}.get(order)
-        if src is None:
-            raise ValueError("order must be 0 or 1 for a recorded trajectory")
-        return np.stack([np.interp(t, self.t, src[:, k]) for k in range(3)], -1)
+        return np.stack([np.interp(t, self.t, self.p[:, k]) for k in range(3)], -1)
 
     def rotation(self, t: np.ndarray) -> np.ndarray:
         """(N,3,3) world-from-body rotations at times ``t``."""
@@ -92,16 +94,33 @@ class Recording:
     flight_z: tuple[float, float]
 
 
-def _camera_extrinsic(root: Path, camera_yaml: str | Path | None) -> np.ndarray:
-    path = Path(camera_yaml) if camera_yaml else root / "mav0" / "cam0" / "sensor.yaml"
-    if not path.is_file():
-        raise DataError(f"{root}: no cam0/sensor.yaml for the camera extrinsic; pass the camera yaml of the "
-                        f"same rig (e.g. another sequence's mav0/cam0/sensor.yaml)")
-    T_BS = _T_BS(load_euroc_yaml(path), path)
-    imu_yaml = root / "mav0" / "imu0" / "sensor.yaml"
-    T_B_imu = _T_BS(load_euroc_yaml(imu_yaml), imu_yaml) if imu_yaml.is_file() else np.eye(4)
-    # the recorded ground truth and IMU are of the IMU frame: express the camera in it
-    return np.linalg.inv(T_B_imu) @ T_BS
+def _camera_extrinsic(root: Path, seq: EurocSequence, camera_yaml: str | Path | None) -> np.ndarray:
+    """(4,4) IMU-from-camera of cam0 (the recorded ground truth and IMU are of the IMU frame)."""
+    if camera_yaml:
+        path = Path(camera_yaml)
+        if not path.is_file():
+            raise DataError(f"camera yaml {path} not found")
+    else:
+        path = seq.root / "cam0" / "sensor.yaml"
+        if not path.is_file():
+            raise DataError(f"{root}: no cam0/sensor.yaml for the camera extrinsic; pass the camera yaml of "
+                            f"the same rig (e.g. another sequence's mav0/cam0/sensor.yaml)")
+    return np.linalg.inv(seq.T_B_imu) @ read_T_BS(path)
+
+
+def _camera_times(root: Path, seq: EurocSequence) -> np.ndarray:
+    """(F,) cam0 times (s): from ``cam0/data.csv`` whether or not its images exist (a replay renders its
+    own), else the reader's (``cam0_timestamps.txt``)."""
+    csv = seq.root / "cam0" / "data.csv"
+    if csv.is_file():
+        tab = read_table(csv, n_numeric=1, text_cols=1, sep=",")
+        t = ns_to_s(tab.first, tab.path, tab.lines)
+        t = t[check_increasing(t, tab.path, tab.lines)]
+    else:
+        t = np.asarray(seq.frame_times, dtype=np.float64)
+    if len(t) == 0:
+        raise DataError(f"{root}: no camera timestamps (mav0/cam0/data.csv or mav0/cam0_timestamps.txt)")
+    return t
 
 
 def load_recording(path: str | Path, camera_yaml: str | Path | None = None,
@@ -114,20 +133,32 @@ def load_recording(path: str | Path, camera_yaml: str | Path | None = None,
         duration: keep only this many seconds from the first frame with ground truth (None: all).
     """
     root = Path(path)
-    seq = EurocSequence(root)
+    if duration is not None and not (np.isfinite(duration) and duration > 0):
+        raise DataError(f"replay duration must be a positive number of seconds, not {duration}")
+    seq = EurocSequence(root, EurocOptions(stereo=False))
     gt = seq.ground_truth
     if gt is None:
         raise DataError(f"{root}: no ground truth (state_groundtruth_estimate0) to replay")
-    t_frames = np.asarray(seq.frame_times, dtype=np.float64)
-    t_frames = t_frames[(t_frames >= gt.t[0]) & (t_frames <= gt.t[-1])]
-    if duration is not None:
-        t_frames = t_frames[t_frames <= t_frames[0] + duration + 1e-9] if len(t_frames) else t_frames
+    if seq.imu is None or len(seq.imu) < 2:
+        raise DataError(f"{root}: no imu0/data.csv to replay")
+    t_all = _camera_times(root, seq)
+    t_frames = t_all[(t_all >= gt.t[0]) & (t_all <= gt.t[-1])]
     if len(t_frames) < 2:
-        raise DataError(f"{root}: fewer than two camera times inside the ground truth's span")
-    imu = seq.imu.between(t_frames[0] - IMU_MARGIN_S, t_frames[-1] + IMU_MARGIN_S)
+        raise DataError(f"{root}: the camera times ({t_all[0]:.3f}-{t_all[-1]:.3f} s) and the ground truth "
+                        f"({gt.t[0]:.3f}-{gt.t[-1]:.3f} s) share fewer than two frames")
+    if duration is not None:
+        t_frames = t_frames[t_frames - t_frames[0] <= duration]  # relative times: exact at 1e9 s epochs
+        if len(t_frames) < 2:
+            raise DataError(f"replay duration {duration} s holds fewer than two frames")
+    imu = seq.imu.between(t_frames[0] - MARGIN_S, t_frames[-1] + MARGIN_S)
     if len(imu) < 2 or imu.t[0] > t_frames[0] or imu.t[-1] < t_frames[-1]:
         raise DataError(f"{root}: the IMU log does not cover the frames {t_frames[0]:.3f}-{t_frames[-1]:.3f} s")
-    keep = (gt.t >= t_frames[0] - IMU_MARGIN_S) & (gt.t <= t_frames[-1] + IMU_MARGIN_S)
+    keep = (gt.t >= t_frames[0] - MARGIN_S) & (gt.t <= t_frames[-1] + MARGIN_S)
+    gaps = np.diff(gt.t[keep])
+    if len(gaps) and gaps.max() > MAX_GT_GAP_S:
+        k = int(np.argmax(gaps))
+        raise DataError(f"{root}: the ground truth has a {gaps[k]:.3f} s gap at {gt.t[keep][k]:.3f} s, inside the "
+                        f"frames (at most {MAX_GT_GAP_S} s is interpolated); replay a --duration before it")
     p = gt.T[keep, :3, 3]
     centre = 0.5 * (p[:, :2].min(0) + p[:, :2].max(0))
     offset = np.array([centre[0], centre[1], p[:, 2].min() - FLOOR_CLEARANCE_M])
@@ -135,5 +166,6 @@ def load_recording(path: str | Path, camera_yaml: str | Path | None = None,
     moved = Trajectory(gt.t[keep], T_shift @ gt.T[keep])
     q = moved.T[:, :3, 3]
     radius = max(float(np.hypot(q[:, 0], q[:, 1]).max()), MIN_FLIGHT_RADIUS_M)
-    return Recording(t_frames, RecordedTrajectory(moved), imu, seq.imu_noise, _camera_extrinsic(root, camera_yaml),
-                     offset, radius, (float(q[:, 2].min()), float(q[:, 2].max())))
+    return Recording(t_frames, RecordedTrajectory(moved), imu, seq.imu_noise,
+                     _camera_extrinsic(root, seq, camera_yaml), offset, radius,
+                     (float(q[:, 2].min()), float(q[:, 2].max())))

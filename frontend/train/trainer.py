@@ -304,6 +304,12 @@ class Trainer:
             weights.metric = 0.0
         return clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app, weights)
 
+    def _clock(self) -> float:
+        """Wall time (s) once queued device work has finished (CUDA runs asynchronously)."""
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
     def train_step(self) -> dict:
         """One optimiser step on this rank's clip; returns the loss and the loss terms. Wall seconds of its
         phases (data, forward, backward, optimiser) are left in :attr:`phase_seconds`."""
@@ -317,9 +323,9 @@ class Trainer:
                                   with_imu=vi)
         clip = clip.to(self.device)
         self.model.train()
-        t_forward = time.perf_counter()
+        t_forward = self._clock()
         loss, metrics = self.forward(clip)
-        t_backward = time.perf_counter()
+        t_backward = self._clock()
         self.phase_seconds = {"data": t_forward - t_data, "forward": t_backward - t_forward}
         self.opt.zero_grad(set_to_none=True)
         if not all_finite(loss, self.dist):
@@ -329,13 +335,13 @@ class Trainer:
                 self.opt.zero_grad(set_to_none=True)
             return {"loss": float("nan"), **metrics}
         loss.backward()
-        t_opt = time.perf_counter()
+        t_opt = self._clock()
         torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
         self.opt.step()
         self.sched.step()
         if self.ema is not None:
             self.ema.update(self.model)
-        self.phase_seconds.update(backward=t_opt - t_backward, optimiser=time.perf_counter() - t_opt)
+        self.phase_seconds.update(backward=t_opt - t_backward, optimiser=self._clock() - t_opt)
         return {"loss": float(loss.detach()), **metrics}
 
     def _save(self) -> None:

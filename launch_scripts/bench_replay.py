@@ -1,0 +1,81 @@
+"""Benchmark: the VIO systems on a replayed real flight (real trajectory and IMU, rendered images).
+
+Renders the recording (default: ../shared/data/euroc_MH_03_imu_gt, the camera extrinsic from the V1_01
+excerpt's cam0, the same EuRoC rig) once with ``dvi-slam synth --replay --stereo``, then runs classic
+mono + IMU, classic stereo + IMU and, unless ``--no-dvi``, the learned system (mono + IMU), each with LM
+windows in sequential mode. Writes one JSON (default logs/replay.json) with every run's metrics and prints a
+Markdown table.
+
+Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage3/last.pt] [--duration S]
+       [--seed 0] [--no-dvi] [--out logs/replay.json] [--work out/bench_replay]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from dvi_slam.bench import markdown_table, run_cli_json
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+DEFAULT_RECORDING = SHARED / "euroc_MH_03_imu_gt"
+DEFAULT_CAMERA_YAML = SHARED / "euroc_V1_01_excerpt" / "mav0" / "cam0" / "sensor.yaml"
+RUN_TIMEOUT_S = 7200.0  # the learned system runs several times slower than real time on 2 cores
+
+
+def _rendered(ds: Path) -> bool:
+    """Whether ``ds`` holds a complete render: every frame row has its depth image (written last per frame)."""
+    csv = ds / "mav0" / "depth0" / "data.csv"
+    if not csv.is_file():
+        return False
+    rows = sum(1 for line in csv.read_text().splitlines() if line and not line.startswith("#"))
+    return rows > 0 and rows == len(list((ds / "mav0" / "depth0" / "data").glob("*.png")))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recording", default=str(DEFAULT_RECORDING))
+    ap.add_argument("--camera-yaml", default=str(DEFAULT_CAMERA_YAML))
+    ap.add_argument("--weights", default=None, help="DVI network checkpoint (default: untrained)")
+    ap.add_argument("--duration", type=float, default=None, help="seconds of the recording (default: all)")
+    ap.add_argument("--seed", type=int, default=0, help="room seed")
+    ap.add_argument("--no-dvi", action="store_true", help="only the classic system")
+    ap.add_argument("--out", default="logs/replay.json")
+    ap.add_argument("--work", default="out/bench_replay")
+    args = ap.parse_args()
+    name = Path(args.recording).name
+    ds = Path(args.work) / (f"{name}_room{args.seed}" + (f"_{args.duration:g}s" if args.duration else ""))
+    if not _rendered(ds):
+        shutil.rmtree(ds, ignore_errors=True)  # an interrupted render: start again
+        cmd = [sys.executable, "-m", "dvi_slam.cli", "synth", str(ds), "--replay", args.recording, "--replay-camera",
+               args.camera_yaml, "--seed", str(args.seed), "--stereo", "--quiet"]
+        if args.duration:
+            cmd += ["--duration", str(args.duration)]
+        subprocess.run(cmd, check=True)
+    runs = [("classic", "mono-imu"), ("classic", "stereo-imu")] + ([] if args.no_dvi else [("dvi", "mono-imu")])
+    rows = []
+    for system, sensors in runs:
+        cmd = ["run", str(ds), "--system", system, "--sensors", sensors, "--solver", "lm", "--sequential", "--out",
+               str(Path(args.work) / f"run_{ds.name}_{system}_{sensors}"), "--json"]
+        if system == "dvi" and args.weights:
+            cmd += ["--weights", args.weights]
+        m = run_cli_json(cmd, timeout_s=RUN_TIMEOUT_S)
+        rows.append({**m, "dataset": f"{name} replay, room {args.seed}", "system": system, "sensors": sensors})
+        print(json.dumps(rows[-1]), flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "recording": args.recording,
+                                          "duration": args.duration, "weights": args.weights, "runs": rows},
+                                         indent=2) + "\n")
+    print("\n" + markdown_table(rows, ["dataset", "system", "sensors"],
+                                [("ate_rmse", "ATE (m)"), ("ate_scale_rmse", "ATE Sim(3) (m)"),
+                                 ("sim3_scale", "Sim(3) scale"), ("gt_length_m", "path (m)"),
+                                 ("n_matched", "frames"), ("rtf", "RTF")]))
+
+
+if __name__ == "__main__":
+    main()
