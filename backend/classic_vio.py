@@ -63,6 +63,7 @@ _MAX_GATE_REMOVALS = 2  # observations a rebuild may drop from one track
 INIT_LM_ITERATIONS_PER_KEYFRAME = 2  # while the buffered keyframes are added for the refinement
 INIT_REFINE_ITERATIONS = 30
 MIN_SHARED_TRACKS = 10  # tracks two frames must share before their median motion says anything
+KEYFRAME_TIME_EPS_S = 1e-6  # frame stamps are float seconds: 10 frames at 20 Hz must count as 0.5 s
 
 
 @dataclass
@@ -80,6 +81,14 @@ class ClassicVioConfig:
         static start (IMU and features at rest) initialises after this many; max_init_keyframes: the buffer
         slides beyond this. max_scale_rel_std: mono alignment accepted below this relative scale std.
         init_retry_every: after a failed attempt, retry every this many keyframes.
+    Keyframes (after initialisation):
+        keyframe_min_parallax_px: a frontend keyframe becomes a state only if its tracks moved this much
+            since the last state once the gyro's rotation is taken out (0 keeps every frontend keyframe).
+            The frontend has no IMU, so its parallax includes rotation: in a fast turn it marks nearly
+            every frame, and a window of 10 such keyframes spans half a second, too short to hold the
+            gauge (on the replayed MH_03 flight the whole LM window turned 10 degrees in yaw in 0.6 s).
+        keyframe_min_tracked_ratio, keyframe_max_interval_s: a frontend keyframe is kept anyway when
+            fewer of the last state's tracks survive, or when this long has passed since it.
         static_flow_px: median track motion over the buffer below which a static IMU window counts; the
             same threshold between two keyframes gates the zero-motion update (``zero_motion``).
         prior_*: sigmas of the priors on the first state (rotation rad, position m, velocity m/s after
@@ -116,6 +125,9 @@ class ClassicVioConfig:
     init_refine: bool = True
     reuse_observations: bool = True
     init_retry_every: int = 3
+    keyframe_min_parallax_px: float = 15.0
+    keyframe_min_tracked_ratio: float = 0.6
+    keyframe_max_interval_s: float = 0.5
     gyro_bias_walk_scale: float = 5.0
     zero_motion: ZeroMotionConfig = field(default_factory=ZeroMotionConfig)
     solver: SolverOptions = field(default_factory=SolverOptions)
@@ -216,6 +228,7 @@ class ClassicVioBackend:
         self._seq = 0
         self.initialised_by: str | None = None  # "static" or "alignment"
         self.zero_motion_keyframes = 0  # keyframes that got a zero-motion update (backend.zero_motion)
+        self.turn_only_keyframes = 0  # frontend keyframes kept as plain frames (see _only_turned)
         self._gyro_cache: dict[tuple[float, float], np.ndarray] = {}
         self._poses: dict[int, np.ndarray] = {}
 
@@ -289,7 +302,7 @@ class ClassicVioBackend:
                                                 or len(self._init_buffer) >= self.config.max_init_keyframes)):
                     self._try_initialise()
             return self._frames[-1] if self._keyframes and payload.is_keyframe else None
-        if payload.is_keyframe:
+        if payload.is_keyframe and not self._only_turned(payload):
             self._add_keyframe(payload)
             kf = self._keyframes[-1]
             s = self._state(kf.k)
@@ -434,6 +447,39 @@ class ClassicVioBackend:
         factors.update(new_smart)
         self._estimate, consumed = self._solver.update(k, values, factors, remove)
         self._after_marginalisation(consumed)
+
+    def _only_turned(self, payload: TrackedFeaturesPayload) -> bool:
+        """Whether a frontend keyframe is no new view for the window: most of the last state's tracks are
+        still seen, little time passed, and with the gyro's rotation since the last state removed they
+        moved less than ``keyframe_min_parallax_px`` (mean over the shared tracks, left camera)."""
+        cfg = self.config
+        if cfg.keyframe_min_parallax_px <= 0:
+            return False
+        kf = self._keyframes[-1]
+        if payload.t - kf.t >= cfg.keyframe_max_interval_s - KEYFRAME_TIME_EPS_S:
+            return False
+        now = _left_tracks(payload)
+        shared = [tid for tid in now if tid in kf.uv]
+        if len(shared) < max(MIN_SHARED_TRACKS, cfg.keyframe_min_tracked_ratio * len(kf.uv)):
+            return False
+        cam = self.cameras[0]
+        pim = preintegrate(self._imu.data(), kf.t, payload.t, self._bias(kf.k), self._params)
+        R_bc = cam.T_bc[:3, :3]
+        R_c0c1 = R_bc.T @ pim.deltaRij().matrix() @ R_bc  # camera at the state <- camera now
+        uv_now = np.array([now[tid] for tid in shared], dtype=np.float64)
+        uv_kf = np.array([kf.uv[tid] for tid in shared], dtype=np.float64)
+        rays = np.c_[(uv_now[:, 0] - cam.cx) / cam.fx, (uv_now[:, 1] - cam.cy) / cam.fy, np.ones(len(shared))]
+        turned = rays @ R_c0c1.T  # where the rays of now pointed in the state's camera (points at infinity)
+        ahead = turned[:, 2] > 0
+        if not ahead.any():
+            return False
+        pred = np.c_[cam.fx * turned[ahead, 0] / turned[ahead, 2] + cam.cx,
+                     cam.fy * turned[ahead, 1] / turned[ahead, 2] + cam.cy]
+        parallax = float(np.linalg.norm(pred - uv_kf[ahead], axis=1).mean())
+        if parallax < cfg.keyframe_min_parallax_px:
+            self.turn_only_keyframes += 1
+            return True
+        return False
 
     # ------------------------------------------------------------------------------ smart factors
     def _make_smart_params(self) -> gtsam.SmartProjectionParams:

@@ -2,12 +2,12 @@
 
 Renders the recording (default: ../shared/data/euroc_MH_03_imu_gt, the camera extrinsic from the V1_01
 excerpt's cam0, the same EuRoC rig) once with ``dvi-slam synth --replay --stereo``, then runs classic
-mono + IMU, classic stereo + IMU and, unless ``--no-dvi``, the learned system (mono + IMU), each with LM
-windows in sequential mode. Writes one JSON (default logs/replay.json) with every run's metrics and prints a
-Markdown table.
+mono + IMU and classic stereo + IMU (iSAM2 and LM windows each) and, unless ``--no-dvi``, the learned system
+(mono + IMU, LM windows), all in sequential mode. Writes one JSON (default logs/replay.json) with every
+run's metrics and prints a Markdown table.
 
 Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage3/last.pt] [--duration S]
-       [--seed 0] [--no-dvi] [--out logs/replay.json] [--work out/bench_replay]
+       [--seed 0] [--no-dvi [--keep-others]] [--out logs/replay.json] [--work out/bench_replay]
 """
 
 from __future__ import annotations
@@ -45,6 +45,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None, help="seconds of the recording (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="room seed")
     ap.add_argument("--no-dvi", action="store_true", help="only the classic system")
+    ap.add_argument("--keep-others", action="store_true",
+                    help="keep the rows of systems not run now from an existing --out of the same recording "
+                         "(e.g. re-run the classic rows only)")
     ap.add_argument("--out", default="logs/replay.json")
     ap.add_argument("--work", default="out/bench_replay")
     args = ap.parse_args()
@@ -57,21 +60,31 @@ def main() -> None:
         if args.duration:
             cmd += ["--duration", str(args.duration)]
         subprocess.run(cmd, check=True)
-    runs = [("classic", "mono-imu"), ("classic", "stereo-imu")] + ([] if args.no_dvi else [("dvi", "mono-imu")])
+    runs = [("classic", sensors, solver) for sensors in ("mono-imu", "stereo-imu") for solver in ("isam2", "lm")]
+    runs += [] if args.no_dvi else [("dvi", "mono-imu", "lm")]
     rows = []
-    for system, sensors in runs:
-        cmd = ["run", str(ds), "--system", system, "--sensors", sensors, "--solver", "lm", "--sequential", "--out",
-               str(Path(args.work) / f"run_{ds.name}_{system}_{sensors}"), "--json"]
+    for system, sensors, solver in runs:
+        cmd = ["run", str(ds), "--system", system, "--sensors", sensors, "--solver", solver, "--sequential", "--out",
+               str(Path(args.work) / f"run_{ds.name}_{system}_{sensors}_{solver}"), "--json"]
         if system == "dvi" and args.weights:
             cmd += ["--weights", args.weights]
         m = run_cli_json(cmd, timeout_s=RUN_TIMEOUT_S)
-        rows.append({**m, "dataset": f"{name} replay, room {args.seed}", "system": system, "sensors": sensors})
+        rows.append({**m, "dataset": f"{name} replay, room {args.seed}", "system": system, "sensors": sensors,
+                     "solver": solver})
         print(json.dumps(rows[-1]), flush=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "recording": args.recording,
+    for r in rows:
+        r["date"] = time.strftime("%Y-%m-%d")
+    out = Path(args.out)
+    if args.keep_others and out.is_file():
+        old = json.loads(out.read_text())
+        if old.get("recording") == args.recording and old.get("duration") == args.duration:
+            done = {(r["system"], r["sensors"], r["solver"]) for r in rows}
+            rows = [r for r in old["runs"] if (r["system"], r["sensors"], r["solver"]) not in done] + rows
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d"), "recording": args.recording,
                                           "duration": args.duration, "weights": args.weights, "runs": rows},
                                          indent=2) + "\n")
-    print("\n" + markdown_table(rows, ["dataset", "system", "sensors"],
+    print("\n" + markdown_table(rows, ["dataset", "system", "sensors", "solver"],
                                 [("ate_rmse", "ATE (m)"), ("ate_scale_rmse", "ATE Sim(3) (m)"),
                                  ("sim3_scale", "Sim(3) scale"), ("gt_length_m", "path (m)"),
                                  ("n_matched", "frames"), ("rtf", "RTF")]))

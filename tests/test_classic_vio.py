@@ -203,3 +203,49 @@ def test_static_start_initialises(sensors, solver):
     assert tilt < STATIC_TILT_DEG
     assert np.linalg.norm(traj.velocity[0]) < 0.02
     assert res.ate_rmse < ATE_MONO_M
+
+
+def test_keyframes_that_only_turn_the_camera_stay_plain_frames():
+    """The frontend marks keyframes by raw parallax (it has no IMU); the backend takes the gyro's rotation
+    out and keeps a frontend keyframe as a plain frame when what is left is small, unless tracks were lost
+    or time passed."""
+    import gtsam
+    from gtsam.symbol_shorthand import B
+
+    from backend.classic_vio import _Keyframe
+    from dvi_common.synth.generator import rig_cameras
+
+    cam = rig_cameras(376, 240, False)[0]
+    be = ClassicVioBackend([cam], EUROC_IMU_NOISE, solver="lm", window=WINDOW, sensors="mono-imu")
+    rate = np.array([0.0, 0.0, 0.8])  # rad/s about body z (the camera's -y): a fast pan
+    t0 = 1.0
+    for t in np.arange(t0 - 0.05, t0 + 1.0, 0.005):
+        be.add_imu(float(t), rate, np.array([0.0, 0.0, 9.81]))
+    rng = np.random.default_rng(0)
+    uv_kf = np.c_[rng.uniform(20, 356, 60), rng.uniform(20, 220, 60)]
+    be._keyframes = [_Keyframe(0, t0, 0, {i: uv for i, uv in enumerate(uv_kf)})]
+    be._estimate = gtsam.Values()
+    be._estimate.insert(B(0), gtsam.imuBias.ConstantBias())
+
+    def payload(t, uv, ids=None):
+        ids = np.arange(len(uv)) if ids is None else ids
+        return TrackedFeaturesPayload(Header("features", 1, t), 1, t, True, ids.astype(np.int64), uv,
+                                      np.full_like(uv, np.nan))
+
+    def turned(dt):
+        """Pixels of the keyframe's points at infinity after turning for dt seconds at ``rate``."""
+        R_bc = cam.T_bc[:3, :3]
+        R_b = gtsam.Rot3.Expmap(rate * dt).matrix()  # body at t0 <- body now
+        R_c0c1 = R_bc.T @ R_b @ R_bc
+        rays = np.c_[(uv_kf - [cam.cx, cam.cy]) / [cam.fx, cam.fy], np.ones(len(uv_kf))] @ R_c0c1  # R^T r
+        return np.c_[cam.fx * rays[:, 0] / rays[:, 2] + cam.cx, cam.fy * rays[:, 1] / rays[:, 2] + cam.cy]
+
+    dt = 0.15
+    moved = turned(dt)
+    assert np.linalg.norm(moved - uv_kf, axis=1).mean() > 25.0  # raw parallax: the frontend's keyframe
+    assert be._only_turned(payload(t0 + dt, moved))  # but the turn explains it
+    assert be.turn_only_keyframes == 1
+    assert not be._only_turned(payload(t0 + dt, moved + [20.0, 0.0]))  # parallax the turn does not explain
+    assert not be._only_turned(payload(t0 + 0.6, turned(0.6)))  # too long since the last state
+    few = np.arange(20)
+    assert not be._only_turned(payload(t0 + dt, moved[few], few))  # most of the state's tracks are gone
