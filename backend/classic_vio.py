@@ -53,7 +53,7 @@ from .imu_buffer import ImuBuffer
 from .vi_init import InitialisationError, ViInitResult, align_visual_inertial, is_static, static_init
 from .visual_sfm import sfm_poses, stereo_scale
 from .window_solvers import Isam2Window, LmWindow, SolverOptions
-from .zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
+from .zero_motion import ZeroMotionConfig, is_quiet, is_still, quiet_since, zero_motion_factors
 
 log = logging.getLogger(__name__)
 
@@ -229,6 +229,7 @@ class ClassicVioBackend:
         self.initialised_by: str | None = None  # "static" or "alignment"
         self.zero_motion_keyframes = 0  # keyframes that got a zero-motion update (backend.zero_motion)
         self.turn_only_keyframes = 0  # frontend keyframes kept as plain frames (see _only_turned)
+        self._quiet_from: float | None = None  # start of the current run of still-looking keyframe pairs
         self._gyro_cache: dict[tuple[float, float], np.ndarray] = {}
         self._poses: dict[int, np.ndarray] = {}
 
@@ -420,8 +421,12 @@ class ClassicVioBackend:
             factors[self._handle()] = imu_factor(prev.k, k, pim)
             state, bias = init if init is not None else (propagate(self._state(prev.k), bias_prev, pim), bias_prev)
             uv = _left_tracks(payload)
-            if is_still(cfg.zero_motion, self._imu.data(), prev.t, payload.t, median_track_motion(prev.uv, uv),
-                        cfg.static_flow_px, state.velocity(), self.gravity):
+            motion = median_track_motion(prev.uv, uv)
+            self._quiet_from = quiet_since(cfg.zero_motion, self._quiet_from,
+                                           is_quiet(cfg.zero_motion, self._imu.data(), prev.t, payload.t, motion,
+                                                    cfg.static_flow_px, self.gravity), prev.t)
+            if is_still(cfg.zero_motion, self._imu.data(), prev.t, payload.t, motion, cfg.static_flow_px,
+                        state.velocity(), self.gravity, quiet_from=self._quiet_from):
                 for f in zero_motion_factors(prev.k, k, cfg.zero_motion):
                     factors[self._handle()] = f
                 self.zero_motion_keyframes += 1

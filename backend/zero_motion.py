@@ -13,6 +13,13 @@ A pair counts as still only if all three tests agree, because each alone has a c
 - the image barely moved (a far scene seen at constant velocity also passes this);
 - the IMU is static by :func:`backend.vi_init.is_static` (uniform motion also passes this);
 - the speed predicted by the window is small (a drifting estimate also passes this, but not a real move).
+
+The speed test has a false negative of its own: an estimate that drifted before the body came to rest (on
+the replayed MH_03 flight the learned system reached 0.8 m/s while the MAV stood still, then integrated its
+bias ever faster) is never told it stopped. So once image and IMU have both read still for
+``sustained_s`` the speed test is waived: a scene that shows no flow for a second while the body really
+moves at walking speed would have to be tens of metres away in every direction (``sustained_s: 0`` keeps
+the speed test always, for long-range scenes such as high-altitude flight).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ class ZeroMotionConfig:
             ``zupt_max_velocity`` default).
         rot_sigma, pos_sigma: rad, m; std of the no-motion factor between the two keyframes.
         vel_sigma: m/s; std of the zero-velocity prior on the later keyframe.
+        sustained_s: s; after image and IMU have read still this long, the speed test is waived (0: never).
         imu: what the IMU must show over the pair's interval (:class:`backend.vi_init.StaticThresholds`).
     """
 
@@ -47,12 +55,31 @@ class ZeroMotionConfig:
     rot_sigma: float = 1e-3
     pos_sigma: float = 2e-3
     vel_sigma: float = 1e-2
+    sustained_s: float = 1.0
     imu: StaticThresholds | None = None
+
+
+SUSTAINED_EPS_S = 1e-6  # float frame stamps: two 0.5 s keyframe gaps must count as 1 s
+
+
+def is_quiet(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_motion: float | None,
+             image_threshold: float, gravity: float = GRAVITY_MAGNITUDE) -> bool:
+    """The image and IMU tests of :func:`is_still` alone (not the speed): both read still over ``[t0, t1]``."""
+    if not cfg.enabled or image_motion is None or not np.isfinite(image_motion) or image_motion >= image_threshold:
+        return False
+    return is_static(imu, t0, t1, gravity, cfg.imu)
+
+
+def quiet_since(cfg: ZeroMotionConfig, since: float | None, quiet: bool, t0: float) -> float | None:
+    """Start (s) of the run of quiet keyframe pairs that the pair starting at ``t0`` extends (``quiet``) or ends."""
+    if not quiet:
+        return None
+    return t0 if since is None else since
 
 
 def is_still(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_motion: float | None,
              image_threshold: float, predicted_velocity: np.ndarray,
-             gravity: float = GRAVITY_MAGNITUDE) -> bool:
+             gravity: float = GRAVITY_MAGNITUDE, quiet_from: float | None = None) -> bool:
     """Whether the body stood still between keyframes at ``t0`` and ``t1`` (s).
 
     Args:
@@ -62,12 +89,15 @@ def is_still(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_mo
             displacement in px, or the network's mean flow in grid px); None (not measured) is never still.
         image_threshold: the same unit; below it the image counts as still.
         predicted_velocity: (3,) the window's velocity estimate for the later keyframe (world frame, m/s).
+        quiet_from: start (s) of the run of consecutive quiet pairs ending at ``t1`` (:func:`quiet_since`),
+            None if unknown; from ``cfg.sustained_s`` on, the speed test is waived.
     """
-    if not cfg.enabled or image_motion is None or not np.isfinite(image_motion) or image_motion >= image_threshold:
+    if not is_quiet(cfg, imu, t0, t1, image_motion, image_threshold, gravity):
         return False
-    if not np.all(np.isfinite(predicted_velocity)) or np.linalg.norm(predicted_velocity) >= cfg.max_speed:
-        return False
-    return is_static(imu, t0, t1, gravity, cfg.imu)
+    if np.all(np.isfinite(predicted_velocity)) and np.linalg.norm(predicted_velocity) < cfg.max_speed:
+        return True
+    return (cfg.sustained_s > 0 and quiet_from is not None
+            and t1 - quiet_from >= cfg.sustained_s - SUSTAINED_EPS_S)
 
 
 def zero_motion_factors(k0: int, k1: int, cfg: ZeroMotionConfig) -> tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor]:

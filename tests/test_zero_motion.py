@@ -14,7 +14,7 @@ import pytest
 from gtsam.symbol_shorthand import B, V, X
 
 from backend.dense_vio import DenseVioBackend, DenseVioConfig
-from backend.zero_motion import ZeroMotionConfig, is_still, zero_motion_factors
+from backend.zero_motion import ZeroMotionConfig, is_quiet, is_still, quiet_since, zero_motion_factors
 from dvi_common.data.euroc import EurocSequence
 from dvi_common.data.types import EUROC_IMU_NOISE, ImuData, PinholeCamera
 from dvi_common.geometry import GRAVITY_MAGNITUDE
@@ -117,14 +117,37 @@ def test_dense_backend_holds_a_standing_mav_on_real_imu():
 
 def test_dense_backend_does_not_stop_a_body_in_uniform_motion():
     """Uniform motion reads like rest on the IMU and, before a far scene, on the image: only the speed the
-    window predicts from the first keyframe's velocity tells them apart."""
+    window predicts from the first keyframe's velocity tells them apart, until image and IMU have read
+    still for ``sustained_s`` (the scene would have to be very far), when the speed test is waived."""
+    from dataclasses import replace
+
     imu = _imu(np.random.default_rng(1), 1200)
     imu.t = imu.t + 100.0
     times = 100.2 + KEYFRAME_GAP_S * np.arange(9)
-    for v0, expected in ((np.array([0.3, 0.0, 0.0]), 0), (np.zeros(3), len(times) - 1)):
+    sustained_pairs = int(round(ZeroMotionConfig().sustained_s / KEYFRAME_GAP_S))
+    cases = ((np.array([0.3, 0.0, 0.0]), 1.0, len(times) - sustained_pairs),  # the first pairs: speed says moving
+             (np.array([0.3, 0.0, 0.0]), 0.0, 0),  # sustained_s 0: the speed test always holds
+             (np.zeros(3), 1.0, len(times) - 1))
+    for v0, sustained, expected in cases:
         be = _dense_backend()
+        be.cfg = replace(be.cfg, zero_motion=replace(be.cfg.zero_motion, sustained_s=sustained))
         _run_dense_on_imu(be, imu, times, np.eye(4), v0, STILL_FLOW)
-        assert be.zero_motion_keyframes == expected, v0
+        assert be.zero_motion_keyframes == expected, (v0, sustained)
+
+
+def test_sustained_stillness_stops_an_estimate_that_drifted_before_the_rest():
+    """The speed test alone would never stop a window whose velocity drifted before the body stood still."""
+    cfg = ZeroMotionConfig()
+    imu = _imu(np.random.default_rng(2), 600)
+    still, fast = 0.1, np.array([0.8, 0.0, 0.0])
+    t = imu.t[0] + 0.2
+    assert is_quiet(cfg, imu, t, t + 0.5, still, 0.25)
+    assert not is_still(cfg, imu, t, t + 0.5, still, 0.25, fast)  # one quiet pair: the speed test holds
+    since = quiet_since(cfg, quiet_since(cfg, None, True, t), True, t + 0.5)
+    assert since == t
+    assert is_still(cfg, imu, t + 0.5, t + 1.0, still, 0.25, fast, quiet_from=since)  # a quiet second
+    assert not is_still(cfg, imu, t + 0.5, t + 1.0, 0.3, 0.25, fast, quiet_from=since)  # the image moved
+    assert quiet_since(cfg, since, False, t + 1.0) is None  # a moving pair ends the run
 
 
 def test_dense_backend_does_not_stop_a_moving_body_that_the_image_calls_still():
