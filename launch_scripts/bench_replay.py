@@ -7,7 +7,7 @@ mono + IMU and classic stereo + IMU (iSAM2 and LM windows each) and, unless ``--
 run's metrics and prints a Markdown table.
 
 Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage3/last.pt] [--duration S]
-       [--seed 0] [--no-dvi [--keep-others]] [--out logs/replay.json] [--work out/bench_replay]
+       [--seed 0] [--no-dvi | --no-classic] [--keep-others] [--out logs/replay.json] [--work out/bench_replay]
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None, help="seconds of the recording (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="room seed")
     ap.add_argument("--no-dvi", action="store_true", help="only the classic system")
+    ap.add_argument("--no-classic", action="store_true", help="only the learned system")
     ap.add_argument("--keep-others", action="store_true",
                     help="keep the rows of systems not run now from an existing --out of the same recording "
                          "(e.g. re-run the classic rows only)")
@@ -60,7 +61,8 @@ def main() -> None:
         if args.duration:
             cmd += ["--duration", str(args.duration)]
         subprocess.run(cmd, check=True)
-    runs = [("classic", sensors, solver) for sensors in ("mono-imu", "stereo-imu") for solver in ("isam2", "lm")]
+    runs = [] if args.no_classic else [("classic", sensors, solver) for sensors in ("mono-imu", "stereo-imu")
+                                       for solver in ("isam2", "lm")]
     runs += [] if args.no_dvi else [("dvi", "mono-imu", "lm")]
     rows = []
     for system, sensors, solver in runs:
