@@ -55,6 +55,12 @@ def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam
     return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
 
 
+DENSE_SUSTAINED_S = 0.0
+"""The learned system keeps the zero-motion speed test always (``ZeroMotionConfig.sustained_s`` 0). Its image
+test (the network's flow below 0.25 grid px) is looser than the classic one: with 1 s, the slow synthetic
+sequence got false rest updates while moving (ATE 0.215 -> 1.175 m), and on the replayed MH_03 flight it held
+the standing MAV but still diverged in flight (594 m)."""
+
 @dataclass
 class DenseVioConfig:
     """Window and priors of the dense VIO.
@@ -88,7 +94,7 @@ class DenseVioConfig:
     depth_rel_sigma: float = 0.02
     mono_scale_rel_sigma: float = 0.5
     still_flow_grid_px: float = 0.25
-    zero_motion: ZeroMotionConfig = field(default_factory=ZeroMotionConfig)
+    zero_motion: ZeroMotionConfig = field(default_factory=lambda: ZeroMotionConfig(sustained_s=DENSE_SUSTAINED_S))
 
 
 @dataclass

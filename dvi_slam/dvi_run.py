@@ -59,11 +59,11 @@ def imu_rate_hz(seq) -> float:
 
 def backend_config(window: int = 8, zero_motion: bool = True):
     """The dense VIO settings of a run (sequential and processes alike)."""
-    from backend.dense_vio import DenseVioConfig
+    from backend.dense_vio import DENSE_SUSTAINED_S, DenseVioConfig
     from backend.zero_motion import ZeroMotionConfig
 
     return DenseVioConfig(window=window, first_velocity_sigma=FIRST_VELOCITY_SIGMA,
-                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), zero_motion=ZeroMotionConfig(enabled=zero_motion))
+                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
 
 
 GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
