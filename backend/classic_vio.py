@@ -44,6 +44,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from dvi_common.data.tables import STAMP_EPS_S
 from dvi_common.data.types import ImuNoise, PinholeCamera, Trajectory
 from dvi_common.geometry import GRAVITY_MAGNITUDE, inv_T
 from dvi_common.payloads import Header, StatePayload, TrackedFeaturesPayload
@@ -53,7 +54,7 @@ from .imu_buffer import ImuBuffer
 from .vi_init import InitialisationError, ViInitResult, align_visual_inertial, is_static, static_init
 from .visual_sfm import sfm_poses, stereo_scale
 from .window_solvers import Isam2Window, LmWindow, SolverOptions
-from .zero_motion import ZeroMotionConfig, is_quiet, is_still, quiet_since, zero_motion_factors
+from .zero_motion import ZeroMotionConfig, still_in_run, zero_motion_factors
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,6 @@ _MAX_GATE_REMOVALS = 2  # observations a rebuild may drop from one track
 INIT_LM_ITERATIONS_PER_KEYFRAME = 2  # while the buffered keyframes are added for the refinement
 INIT_REFINE_ITERATIONS = 30
 MIN_SHARED_TRACKS = 10  # tracks two frames must share before their median motion says anything
-KEYFRAME_TIME_EPS_S = 1e-6  # frame stamps are float seconds: 10 frames at 20 Hz must count as 0.5 s
 
 
 @dataclass
@@ -421,12 +421,10 @@ class ClassicVioBackend:
             factors[self._handle()] = imu_factor(prev.k, k, pim)
             state, bias = init if init is not None else (propagate(self._state(prev.k), bias_prev, pim), bias_prev)
             uv = _left_tracks(payload)
-            motion = median_track_motion(prev.uv, uv)
-            self._quiet_from = quiet_since(cfg.zero_motion, self._quiet_from,
-                                           is_quiet(cfg.zero_motion, self._imu.data(), prev.t, payload.t, motion,
-                                                    cfg.static_flow_px, self.gravity), prev.t)
-            if is_still(cfg.zero_motion, self._imu.data(), prev.t, payload.t, motion, cfg.static_flow_px,
-                        state.velocity(), self.gravity, quiet_from=self._quiet_from):
+            still, self._quiet_from = still_in_run(cfg.zero_motion, self._quiet_from, self._imu.data(), prev.t,
+                                                   payload.t, median_track_motion(prev.uv, uv), cfg.static_flow_px,
+                                                   state.velocity(), self.gravity)
+            if still:
                 for f in zero_motion_factors(prev.k, k, cfg.zero_motion):
                     factors[self._handle()] = f
                 self.zero_motion_keyframes += 1
@@ -461,7 +459,7 @@ class ClassicVioBackend:
         if cfg.keyframe_min_parallax_px <= 0:
             return False
         kf = self._keyframes[-1]
-        if payload.t - kf.t >= cfg.keyframe_max_interval_s - KEYFRAME_TIME_EPS_S:
+        if payload.t - kf.t >= cfg.keyframe_max_interval_s - STAMP_EPS_S:
             return False
         now = _left_tracks(payload)
         shared = [tid for tid in now if tid in kf.uv]

@@ -31,7 +31,7 @@ from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_sourc
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
 from .window_solvers import Isam2Window, LmWindow, SolverOptions, copy_state
-from .zero_motion import ZeroMotionConfig, is_quiet, is_still, quiet_since, zero_motion_factors
+from .zero_motion import ZeroMotionConfig, is_still, still_in_run, zero_motion_factors
 
 log = logging.getLogger(__name__)
 
@@ -210,11 +210,9 @@ class DenseVioBackend:
             values.insert(V(n), np.asarray(velocity, float) if velocity is not None else pred.velocity())
             values.insert(B(n), bias)
             factors[prev.n] = imu_factor(prev.n, n, pim)
-            zm = self.cfg.zero_motion
-            self._quiet_from = quiet_since(zm, self._quiet_from, is_quiet(zm, self.imu.data(), prev.t, t, image_motion,
-                                                                          self.cfg.still_flow_grid_px), prev.t)
-            if is_still(zm, self.imu.data(), prev.t, t, image_motion, self.cfg.still_flow_grid_px,
-                        values.atVector(V(n)), quiet_from=self._quiet_from):
+            still, self._quiet_from = still_in_run(self.cfg.zero_motion, self._quiet_from, self.imu.data(), prev.t, t,
+                                                   image_motion, self.cfg.still_flow_grid_px, values.atVector(V(n)))
+            if still:
                 still = zero_motion_factors(prev.n, n, self.cfg.zero_motion)
                 factors[ZERO_MOTION_HANDLE - 2 * n], factors[ZERO_MOTION_HANDLE - 2 * n - 1] = still
                 self.zero_motion_keyframes += 1

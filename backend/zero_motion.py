@@ -30,6 +30,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import V, X
 
+from dvi_common.data.tables import STAMP_EPS_S
 from dvi_common.data.types import ImuData
 from dvi_common.geometry import GRAVITY_MAGNITUDE
 
@@ -57,9 +58,6 @@ class ZeroMotionConfig:
     vel_sigma: float = 1e-2
     sustained_s: float = 1.0
     imu: StaticThresholds | None = None
-
-
-SUSTAINED_EPS_S = 1e-6  # float frame stamps: two 0.5 s keyframe gaps must count as 1 s
 
 
 def is_quiet(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_motion: float | None,
@@ -94,10 +92,27 @@ def is_still(cfg: ZeroMotionConfig, imu: ImuData, t0: float, t1: float, image_mo
     """
     if not is_quiet(cfg, imu, t0, t1, image_motion, image_threshold, gravity):
         return False
+    return _slow_or_sustained(cfg, t1, predicted_velocity, quiet_from)
+
+
+def still_in_run(cfg: ZeroMotionConfig, quiet_from: float | None, imu: ImuData, t0: float, t1: float,
+                 image_motion: float | None, image_threshold: float, predicted_velocity: np.ndarray,
+                 gravity: float = GRAVITY_MAGNITUDE) -> tuple[bool, float | None]:
+    """:func:`is_still` for the next keyframe pair of a sequence, which extends or ends the run of quiet pairs
+    that started at ``quiet_from`` (None: no run). Returns (still, the start of the run now) for the next call;
+    the image and IMU tests run once."""
+    quiet = is_quiet(cfg, imu, t0, t1, image_motion, image_threshold, gravity)
+    run = quiet_since(cfg, quiet_from, quiet, t0)
+    return quiet and _slow_or_sustained(cfg, t1, predicted_velocity, run), run
+
+
+def _slow_or_sustained(cfg: ZeroMotionConfig, t1: float, predicted_velocity: np.ndarray,
+                       quiet_from: float | None) -> bool:
+    """The speed test of :func:`is_still`, waived once the quiet run (from ``quiet_from``) lasts ``sustained_s``."""
     if np.all(np.isfinite(predicted_velocity)) and np.linalg.norm(predicted_velocity) < cfg.max_speed:
         return True
     return (cfg.sustained_s > 0 and quiet_from is not None
-            and t1 - quiet_from >= cfg.sustained_s - SUSTAINED_EPS_S)
+            and t1 - quiet_from >= cfg.sustained_s - STAMP_EPS_S)
 
 
 def zero_motion_factors(k0: int, k1: int, cfg: ZeroMotionConfig) -> tuple[gtsam.NonlinearFactor, gtsam.NonlinearFactor]:

@@ -18,6 +18,9 @@ from ..errors import DataError
 
 log = logging.getLogger(__name__)
 
+STAMP_EPS_S = 1e-6
+"""Slack when comparing float-second time spans: 10 frames at 20 Hz must count as 0.5 s."""
+
 
 @dataclass
 class Table:

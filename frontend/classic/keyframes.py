@@ -6,9 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ClassicFrontendConfig
+from dvi_common.data.tables import STAMP_EPS_S
 
-KEYFRAME_TIME_EPS_S = 1e-6  # frame stamps are float seconds: 10 frames at 20 Hz must count as 0.5 s
+from .config import ClassicFrontendConfig
 
 # why a frame became a keyframe ("" = it did not)
 REASON_FIRST = "first"
@@ -68,7 +68,7 @@ class KeyframeSelector:
             reason = REASON_PARALLAX
         elif ratio < cfg.keyframe_min_tracked_ratio:
             reason = REASON_TRACKED_RATIO
-        elif t - self._kf_t >= cfg.keyframe_max_interval_s - KEYFRAME_TIME_EPS_S:
+        elif t - self._kf_t >= cfg.keyframe_max_interval_s - STAMP_EPS_S:
             reason = REASON_INTERVAL
         return KeyframeDecision(bool(reason), reason, parallax, ratio)
 
