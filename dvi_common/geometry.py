@@ -72,18 +72,30 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
+class PoseInterpolator:
+    """Poses between samples ``(t_ref (N,), T_ref (N,4,4))``: translation linear, rotation slerp. Built once,
+    for many queries (the slerp's set-up over all samples is the costly part)."""
+
+    def __init__(self, t_ref: np.ndarray, T_ref: np.ndarray):
+        self.t = np.asarray(t_ref, dtype=np.float64)
+        self.p = np.asarray(T_ref, dtype=np.float64)[:, :3, 3].copy()
+        self._slerp = Slerp(self.t, Rotation.from_matrix(T_ref[:, :3, :3]))
+
+    def __call__(self, t_query: np.ndarray) -> np.ndarray:
+        """(M,4,4) poses at ``t_query`` (M,), which must lie inside ``[t_ref[0], t_ref[-1]]``."""
+        t_query = np.atleast_1d(np.asarray(t_query, dtype=np.float64))
+        if t_query.min() < self.t[0] or t_query.max() > self.t[-1]:
+            raise ValueError("interpolate_poses: query times outside the reference time range")
+        p = np.stack([np.interp(t_query, self.t, self.p[:, k]) for k in range(3)], axis=-1)
+        return make_T(self._slerp(t_query).as_matrix(), p)
+
+
 def interpolate_poses(t_query: np.ndarray, t_ref: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
     """Interpolate poses at ``t_query`` (M,) from samples ``(t_ref (N,), T_ref (N,4,4))``.
 
     Translation is linear, rotation is slerp. ``t_query`` must lie inside ``[t_ref[0], t_ref[-1]]``.
     """
-    t_query = np.asarray(t_query, dtype=np.float64)
-    if t_query.min() < t_ref[0] or t_query.max() > t_ref[-1]:
-        raise ValueError("interpolate_poses: query times outside the reference time range")
-    slerp = Slerp(t_ref, Rotation.from_matrix(T_ref[:, :3, :3]))
-    R = slerp(t_query).as_matrix()
-    p = np.stack([np.interp(t_query, t_ref, T_ref[:, k, 3]) for k in range(3)], axis=-1)
-    return make_T(R, p)
+    return PoseInterpolator(t_ref, T_ref)(t_query)
 
 
 def tangent_gtsam_to_torch(xi: np.ndarray) -> np.ndarray:

@@ -65,6 +65,15 @@ def load_euroc_yaml(path: Path) -> dict:
     return data
 
 
+def read_image_table(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """A camera's ``data.csv``: (N,) times (s) and the image file names, in time order (duplicates dropped,
+    a decrease refused); whether the images exist is not checked."""
+    tab = read_table(path, n_numeric=1, text_cols=1, sep=",")
+    t = ns_to_s(tab.first, tab.path, tab.lines)
+    keep = check_increasing(t, tab.path, tab.lines)
+    return t[keep], [e[0] for e, k in zip(tab.extra, keep) if k]
+
+
 def read_T_BS(path: str | Path) -> np.ndarray:
     """The (4,4) ``T_BS`` (body-from-sensor) of an EuRoC ``sensor.yaml``; the identity when it has none."""
     path = Path(path)
@@ -161,16 +170,13 @@ class EurocSequence(Sequence):
     def _camera_stamps(self, name: str) -> tuple[np.ndarray, list[Path]]:
         """Timestamps and image paths of camera ``name`` whose image file exists."""
         d = self.root / name
-        tab = read_table(d / "data.csv", n_numeric=1, text_cols=1, sep=",")
-        t = ns_to_s(tab.first, tab.path, tab.lines)
-        keep = check_increasing(t, tab.path, tab.lines)
-        paths = [d / "data" / e[0] for e, k in zip(tab.extra, keep) if k]
-        t = t[keep]
+        t, names = read_image_table(d / "data.csv")
+        paths = [d / "data" / n for n in names]
         exists = np.array([p.is_file() for p in paths], dtype=bool)
         missing = int((~exists).sum())
         if missing:
             log.warning("%s: %d row(s) list images that do not exist; those frames are skipped",
-                        tab.path, missing)
+                        d / "data.csv", missing)
         return t[exists], [p for p, e in zip(paths, exists) if e]
 
     def _load_cameras(self) -> None:

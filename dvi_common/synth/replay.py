@@ -15,13 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
-from ..data.euroc import EurocOptions, EurocSequence, read_T_BS
-from ..data.tables import check_increasing, ns_to_s, read_table
+from ..data.euroc import EurocOptions, EurocSequence, read_image_table, read_T_BS
 from ..data.types import ImuData, ImuNoise, Trajectory
 from ..errors import DataError
-from ..geometry import make_T
+from ..geometry import PoseInterpolator, make_T
 
 FLOOR_CLEARANCE_M = 0.25
 """Height of the flight's lowest body position above the synthetic floor (a MAV standing on the ground)."""
@@ -45,9 +43,8 @@ class RecordedTrajectory:
     def __init__(self, gt: Trajectory):
         if len(gt) < 2:
             raise DataError("a replayed flight needs at least two ground-truth poses")
-        self.t = np.asarray(gt.t, dtype=np.float64)
-        self.p = gt.T[:, :3, 3].copy()
-        self._slerp = Slerp(self.t, Rotation.from_matrix(gt.T[:, :3, :3]))
+        self._interp = PoseInterpolator(gt.t, gt.T)
+        self.t, self.p = self._interp.t, self._interp.p
 
     def _check(self, t: np.ndarray) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
@@ -58,16 +55,15 @@ class RecordedTrajectory:
 
     def position(self, t: np.ndarray) -> np.ndarray:
         """(N,3) world position of the body at times ``t`` (s)."""
-        t = self._check(t)
-        return np.stack([np.interp(t, self.t, self.p[:, k]) for k in range(3)], -1)
+        return self.pose(t)[:, :3, 3]
 
     def rotation(self, t: np.ndarray) -> np.ndarray:
         """(N,3,3) world-from-body rotations at times ``t``."""
-        return self._slerp(self._check(t)).as_matrix()
+        return self.pose(t)[:, :3, :3]
 
     def pose(self, t: np.ndarray) -> np.ndarray:
         """(N,4,4) ``T_wb`` at times ``t``."""
-        return make_T(self.rotation(t), self.position(t))
+        return self._interp(self._check(t))
 
 
 @dataclass
@@ -113,9 +109,7 @@ def _camera_times(root: Path, seq: EurocSequence) -> np.ndarray:
     own), else the reader's (``cam0_timestamps.txt``)."""
     csv = seq.root / "cam0" / "data.csv"
     if csv.is_file():
-        tab = read_table(csv, n_numeric=1, text_cols=1, sep=",")
-        t = ns_to_s(tab.first, tab.path, tab.lines)
-        t = t[check_increasing(t, tab.path, tab.lines)]
+        t = read_image_table(csv)[0]
     else:
         t = np.asarray(seq.frame_times, dtype=np.float64)
     if len(t) == 0:
