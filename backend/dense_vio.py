@@ -55,6 +55,10 @@ def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam
     return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
 
 
+STILL_FLOW_RAD = 0.02
+"""The zero-motion image test's flow limit as an angle: 0.25 grid px of the 160-pixel-wide training grid of a
+78-degree camera (EuRoC, our generator), the limit it was first set at in grid pixels."""
+
 DENSE_SUSTAINED_S = 0.0
 """The learned system keeps the zero-motion speed test always (``ZeroMotionConfig.sustained_s`` 0). Its image
 test (the network's flow below 0.25 grid px) is looser than the classic one: with 1 s, the slow synthetic
@@ -78,9 +82,12 @@ class DenseVioConfig:
         depth_rel_sigma: measured (RGB-D) inverse depth std as a fraction of its value.
         mono_scale_rel_sigma: visual-only mono: a loose prior of the first keyframe's starting inverse depth
             (std as a fraction of it) fixes the scale gauge, which nothing else observes.
-        still_flow_grid_px: with an IMU, a keyframe whose motion-filter flow from the previous one is below
-            this (grid px) may get a zero-motion update (``zero_motion``; the IMU and the predicted speed
-            must agree, see :mod:`backend.zero_motion`).
+        still_flow_rad: with an IMU, a keyframe whose motion-filter flow from the previous one is below
+            this angle (rad; times the grid focal length: grid px) may get a zero-motion update
+            (``zero_motion``; the IMU and the predicted speed must agree, see :mod:`backend.zero_motion`).
+            An angle, not grid pixels: the network's flow noise at rest is about constant in angle, so
+            the test does not change with the run's resolution (on the replayed MH_03 flight, 0.16 grid px
+            at 160x96 and 0.36 at 320x192 while the MAV stood).
     """
 
     window: int = 8
@@ -93,7 +100,7 @@ class DenseVioConfig:
     depth_damping: float = DEPTH_DAMPING
     depth_rel_sigma: float = 0.02
     mono_scale_rel_sigma: float = 0.5
-    still_flow_grid_px: float = 0.25
+    still_flow_rad: float = STILL_FLOW_RAD
     zero_motion: ZeroMotionConfig = field(default_factory=lambda: ZeroMotionConfig(sustained_s=DENSE_SUSTAINED_S))
 
 
@@ -211,7 +218,7 @@ class DenseVioBackend:
             values.insert(B(n), bias)
             factors[prev.n] = imu_factor(prev.n, n, pim)
             still, self._quiet_from = still_in_run(self.cfg.zero_motion, self._quiet_from, self.imu.data(), prev.t, t,
-                                                   image_motion, self.cfg.still_flow_grid_px, values.atVector(V(n)))
+                                                   image_motion, self._still_flow_grid_px(), values.atVector(V(n)))
             if still:
                 still = zero_motion_factors(prev.n, n, self.cfg.zero_motion)
                 factors[ZERO_MOTION_HANDLE - 2 * n], factors[ZERO_MOTION_HANDLE - 2 * n - 1] = still
@@ -233,6 +240,10 @@ class DenseVioBackend:
         self.archive[n] = self.active[n]
         self._solve(n, values, factors, [])
         return n
+
+    def _still_flow_grid_px(self) -> float:
+        """The zero-motion image test's limit on the motion-filter flow, in grid pixels of this run."""
+        return self.cfg.still_flow_rad * float(self.intr[0])
 
     def _bias_prior(self, n: int, bias: gtsam.imuBias.ConstantBias) -> gtsam.PriorFactorConstantBias:
         """The first keyframe's bias prior at ``bias`` with the configured sigmas."""
@@ -485,7 +496,7 @@ class DenseVioBackend:
         trial = make_bias(imu.gyro[m].mean(0))
         self.values.update(B(prev.n), trial)
         pim, pred = self._predict(prev, t)
-        if is_still(self.cfg.zero_motion, imu, prev.t, t, image_motion, self.cfg.still_flow_grid_px, pred.velocity()):
+        if is_still(self.cfg.zero_motion, imu, prev.t, t, image_motion, self._still_flow_grid_px(), pred.velocity()):
             return trial, pim, pred
         self.values.update(B(prev.n), old)
         return None

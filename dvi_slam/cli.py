@@ -19,6 +19,13 @@ from dvi_common.errors import DataError
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
+DVI_RUN_SCALE = 2
+"""The learned system runs at this multiple of its network's training size unless ``--resolution`` is given.
+The network is convolutional and the keyframe rule keeps the flow between keyframes inside its training
+range (about a grid pixel) at any size, while a grid pixel is half the angle at twice the size: at 160x96 one
+cell spans about 5 degrees, too coarse to see the gyro bias's tilt drift before gravity leaks into the speed.
+Measured on the replayed MH_03 flight (first 40 s, mono + IMU): ATE 159 m at 160x96, 0.72 m at 320x192; on
+the synthetic sequences and the EuRoC excerpt see the README."""
 
 
 def _resolution(s: str) -> tuple[int, int]:
@@ -238,8 +245,8 @@ def _run_dvi(args: argparse.Namespace) -> int:
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
-    resolution = args.resolution or (train_cfg.get("width", DVI_RESOLUTION[0]),
-                                     train_cfg.get("height", DVI_RESOLUTION[1]))
+    resolution = args.resolution or (DVI_RUN_SCALE * train_cfg.get("width", DVI_RESOLUTION[0]),
+                                     DVI_RUN_SCALE * train_cfg.get("height", DVI_RESOLUTION[1]))
     seq = open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=resolution)
     check_sensors(seq, args.sensors, args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
@@ -350,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-zero-motion", dest="zero_motion", action="store_false",
                    help="no zero-motion updates (no-motion and zero-velocity factors while the body stands still)")
     r.add_argument("--resolution", type=_resolution, default=None,
-                   help="WxH (default: 376x240 for classic, the network's training size for dvi)")
+                   help="WxH (default: 376x240 for classic, twice the network's training size for dvi)")
     r.add_argument("--out", required=True, help="folder for trajectory.tum, metrics.json, plot, logs")
     r.add_argument("--sequential", action="store_true", help="one process, one thread (deterministic)")
     r.add_argument("--realtime", type=float, default=0.0, help="playback speed (0: as fast as consumed)")

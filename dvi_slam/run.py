@@ -211,7 +211,11 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
     traj = _read_or_empty(out / TRAJECTORY_FILE)
     kfs = _read_or_empty(out / KEYFRAMES_FILE)
     duration = seq.duration()
+    if opt.max_frames is not None and 2 <= opt.max_frames < len(seq):  # the RTF of the part that was run
+        duration = float(seq.frame_times[opt.max_frames - 1] - seq.frame_times[0])
+    res = "native" if opt.resolution is None else f"{opt.resolution[0]}x{opt.resolution[1]}"
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
+               "resolution": res,
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
                "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),

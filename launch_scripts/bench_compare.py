@@ -3,8 +3,8 @@ both systems support), both solved by LM windows. Synthetic sequences (slow, fas
 real EuRoC excerpt when ../shared/data is present. Writes one JSON (default logs/compare.json) with every
 run's metrics.json and prints a Markdown table.
 
-The classic system runs at 376x240 (its pixel thresholds are tuned there), the learned one at its network's
-training size; the ground truth and the ATE alignment (SE(3), and Sim(3) for the scale-free error) are the
+The classic system runs at 376x240 (its pixel thresholds are tuned there), the learned one at its CLI default
+(twice its network's training size); the ground truth and the ATE alignment (SE(3), and Sim(3) for the scale-free error) are the
 same for both.
 
 Usage: python launch_scripts/bench_compare.py --weights checkpoints/stage3/last.pt [--duration 30]

@@ -71,8 +71,10 @@ def test_zero_motion_factors_vanish_at_rest_and_weigh_motion_by_their_sigmas():
     assert vel.error(values) == pytest.approx(0.5 * (step / cfg.vel_sigma) ** 2, rel=1e-6)
 
 
-def _dense_backend() -> DenseVioBackend:
-    cam = PinholeCamera("cam0", 160, 96, 80.0, 80.0, 79.5, 47.5)
+def _dense_backend(scale: int = 1) -> DenseVioBackend:
+    """The dense backend for a 160x96 camera, or ``scale`` times that size (the same field of view)."""
+    cam = PinholeCamera("cam0", 160 * scale, 96 * scale, 80.0 * scale, 80.0 * scale, 80.0 * scale - 0.5,
+                        48.0 * scale - 0.5)
     return DenseVioBackend(cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=6), solver="lm")
 
 
@@ -113,6 +115,28 @@ def test_dense_backend_holds_a_standing_mav_on_real_imu():
     true_bg = np.array([-0.0022, 0.0215, 0.0770])
     assert np.abs(be.all_values().atConstantBias(B(0)).gyroscope() - true_bg).max() < 0.005
     assert np.abs(be_blind.all_values().atConstantBias(B(0)).gyroscope()[2]) < 0.04
+
+
+@needs_excerpt
+def test_dense_image_test_is_an_angle_not_grid_pixels():
+    """The motion-filter flow limit follows the grid focal length: the same still scene reads twice the grid
+    pixels at twice the resolution, and 0.3 grid px is still at 320x192 but motion at 160x96."""
+    imu = EurocSequence(V101).imu
+    times = imu.t[0] + 0.2 + KEYFRAME_GAP_S * np.arange(3)
+    small, large = _dense_backend(), _dense_backend(scale=2)
+    assert large._still_flow_grid_px() == pytest.approx(2 * small._still_flow_grid_px())
+    for be, factor in ((small, 1), (large, 2)):
+        k = 0
+        for n, t in enumerate(times):
+            while k < len(imu.t) and imu.t[k] <= t + 0.3:
+                be.add_imu(imu.t[k], imu.gyro[k], imu.accel[k])
+                k += 1
+            disp = np.full((GRID[0] * factor, GRID[1] * factor), 0.4)
+            if n == 0:
+                be.add_keyframe(0, t, disp, T_wb=be.levelled_pose(t), velocity=np.zeros(3))
+            else:
+                be.add_keyframe(n, t, disp, image_motion=0.3)
+    assert small.zero_motion_keyframes == 0 and large.zero_motion_keyframes == len(times) - 1
 
 
 def test_dense_backend_does_not_stop_a_body_in_uniform_motion():
