@@ -61,7 +61,7 @@ STILL_FLOW_RAD = 0.02
 
 DENSE_SUSTAINED_S = 0.0
 """The learned system keeps the zero-motion speed test always (``ZeroMotionConfig.sustained_s`` 0). Its image
-test (the network's flow below 0.25 grid px) is looser than the classic one: with 1 s, the slow synthetic
+test (the network's flow below 0.25 grid px at 160x96) is looser than the classic one: with 1 s, the slow synthetic
 sequence got false rest updates while moving (ATE 0.215 -> 1.175 m), and on the replayed MH_03 flight it held
 the standing MAV but still diverged in flight (594 m)."""
 

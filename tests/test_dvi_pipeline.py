@@ -95,6 +95,7 @@ def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path)
     assert not np.allclose(ga.T, kfs.T, atol=1e-6)  # and it moved the keyframes
     m = json.loads(r_seq.stdout.strip().splitlines()[-1])
     assert m["global_keyframe_ate_rmse"] is not None
+    assert m["resolution"] == "128x96"  # the default: twice the checkpoint's 64x48 training size
     for name in ("player", "frontend", "backend"):
         assert (tmp_path / "proc" / f"process_{name}.json").is_file()
 
