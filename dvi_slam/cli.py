@@ -290,6 +290,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         sensors = args.sensors or "mono-imu"
         argv = ["--system", "dvi", "--window", "8", "--out", str(out / f"run_dvi_{sensors}_{args.solver}")]
         argv += ["--weights", args.weights] if args.weights else []
+        argv += ["--resolution", f"{args.resolution[0]}x{args.resolution[1]}"] if args.resolution else []
     else:
         sensors = args.sensors or "stereo-imu"
         argv = ["--system", "classic", "--resolution", "376x240", "--out", str(out / f"run_{sensors}_{args.solver}")]
@@ -377,6 +378,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
+    d.add_argument("--resolution", type=_resolution, default=None,
+                   help="dvi: WxH the network runs at (default: twice its training size)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

@@ -94,7 +94,9 @@ def test_bench_helpers(tmp_path):
 @pytest.mark.parametrize("system", ["classic", "dvi"])
 def test_demo_runs_end_to_end(tmp_path, system):
     """The README's main job, on a short sequence: synth once, then run the system (three processes)."""
-    r = _cli("demo", "--out", str(tmp_path), "--duration", "4", "--system", system, "--solver", "lm", "--json")
+    fast = ["--resolution", "160x96"] if system == "dvi" else []  # the network's training size: 4x fewer pixels
+    r = _cli("demo", "--out", str(tmp_path), "--duration", "4", "--system", system, "--solver", "lm", "--json", *fast)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout.strip().splitlines()[-1])
     assert m["system"] == system and m["keyframes"] >= 2 and m["ate_rmse"] is not None
+    assert m["resolution"] == ("160x96" if system == "dvi" else "376x240")
