@@ -277,6 +277,8 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Generate the built-in synthetic sequence (once) and run the classic (default) or the learned system."""
+    from .processes import resolution_text
+
     out = Path(args.out)
     seq_dir = out / f"synth_seed{args.seed}_{args.motion}"
     if not (seq_dir / "mav0").is_dir():
@@ -290,7 +292,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         sensors = args.sensors or "mono-imu"
         argv = ["--system", "dvi", "--window", "8", "--out", str(out / f"run_dvi_{sensors}_{args.solver}")]
         argv += ["--weights", args.weights] if args.weights else []
-        argv += ["--resolution", f"{args.resolution[0]}x{args.resolution[1]}"] if args.resolution else []
+        argv += ["--resolution", resolution_text(args.resolution)] if args.resolution else []
     else:
         sensors = args.sensors or "stereo-imu"
         argv = ["--system", "classic", "--resolution", "376x240", "--out", str(out / f"run_{sensors}_{args.solver}")]

@@ -33,6 +33,11 @@ def _resolution(s: str) -> tuple[int, int] | None:
     return w, h
 
 
+def resolution_text(resolution: tuple[int, int] | None) -> str:
+    """``WxH`` (or ``native`` for None): the form ``--resolution`` takes and ``metrics.json`` records."""
+    return "native" if resolution is None else f"{resolution[0]}x{resolution[1]}"
+
+
 def common_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog)
     p.add_argument("dataset", help="dataset folder (EuRoC ASL, TartanAir, TUM RGB-D)")

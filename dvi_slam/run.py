@@ -22,7 +22,7 @@ import numpy as np
 from dvi_common.errors import DataError
 from dvi_common.trajectory_io import TumWriter, read_tum, write_tum
 
-from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT
+from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT, resolution_text
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +95,8 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
     ns = f"run-{uuid.uuid4().hex[:8]}"
     ports = dict(zip(PROCESS_NAMES, _free_ports(3)))
     ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
-    res = "native" if opt.resolution is None else f"{opt.resolution[0]}x{opt.resolution[1]}"
-    base = [dataset, "--sensors", opt.sensors, "--resolution", res, "--namespace", ns, "--out", str(out),
+    base = [dataset, "--sensors", opt.sensors, "--resolution", resolution_text(opt.resolution), "--namespace", ns,
+            "--out", str(out),
             "--idle-timeout", str(opt.idle_timeout_s), "--die-with-parent"]
     argv = {
         "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
@@ -213,9 +213,8 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
     duration = seq.duration()
     if opt.max_frames is not None and 2 <= opt.max_frames < len(seq):  # the RTF of the part that was run
         duration = float(seq.frame_times[opt.max_frames - 1] - seq.frame_times[0])
-    res = "native" if opt.resolution is None else f"{opt.resolution[0]}x{opt.resolution[1]}"
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
-               "resolution": res,
+               "resolution": resolution_text(opt.resolution),
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
                "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),

@@ -78,16 +78,17 @@ def _dense_backend(scale: int = 1) -> DenseVioBackend:
     return DenseVioBackend(cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=6), solver="lm")
 
 
-def _run_dense_on_imu(be: DenseVioBackend, imu: ImuData, times: np.ndarray, T_wb0, v0, image_motion) -> np.ndarray:
+def _run_dense_on_imu(be: DenseVioBackend, imu: ImuData, times: np.ndarray, T_wb0, v0, image_motion,
+                      grid: tuple[int, int] = GRID) -> np.ndarray:
     """Keyframes at ``times`` with no visual edges: the IMU factors and whatever zero-motion updates the
-    backend makes; ``T_wb0`` None levels the first keyframe by the accelerometer. Returns (K,3) estimated
-    positions."""
+    backend makes; ``T_wb0`` None levels the first keyframe by the accelerometer; ``grid`` (h, w) the
+    backend camera's 1/8 grid. Returns (K,3) estimated positions."""
     k = 0
     for n, t in enumerate(times):
         while k < len(imu.t) and imu.t[k] <= t + 0.3:  # the first keyframe looks 0.25 s ahead
             be.add_imu(imu.t[k], imu.gyro[k], imu.accel[k])
             k += 1
-        disp = np.full(GRID, 0.4)
+        disp = np.full(grid, 0.4)
         if n == 0:
             be.add_keyframe(0, t, disp, T_wb=be.levelled_pose(t) if T_wb0 is None else T_wb0, velocity=v0)
         else:
@@ -126,16 +127,7 @@ def test_dense_image_test_is_an_angle_not_grid_pixels():
     small, large = _dense_backend(), _dense_backend(scale=2)
     assert large._still_flow_grid_px() == pytest.approx(2 * small._still_flow_grid_px())
     for be, factor in ((small, 1), (large, 2)):
-        k = 0
-        for n, t in enumerate(times):
-            while k < len(imu.t) and imu.t[k] <= t + 0.3:
-                be.add_imu(imu.t[k], imu.gyro[k], imu.accel[k])
-                k += 1
-            disp = np.full((GRID[0] * factor, GRID[1] * factor), 0.4)
-            if n == 0:
-                be.add_keyframe(0, t, disp, T_wb=be.levelled_pose(t), velocity=np.zeros(3))
-            else:
-                be.add_keyframe(n, t, disp, image_motion=0.3)
+        _run_dense_on_imu(be, imu, times, None, np.zeros(3), 0.3, (GRID[0] * factor, GRID[1] * factor))
     assert small.zero_motion_keyframes == 0 and large.zero_motion_keyframes == len(times) - 1
 
 
