@@ -120,6 +120,33 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
     return r, Wt, Ji, Jj, Jz
 
 
+def normal_equations(r, Wt, Ji, Jj, Jz, ii: torch.Tensor, jj: torch.Tensor, N: int, eta: float):
+    """Gauss-Newton normal equations of the stacked residual rows (from :func:`linearise`), per keyframe.
+
+    Args:
+        r, Wt (E,P,K); Ji, Jj (E,P,K,6); Jz (E,P,K); ii, jj (E,) edges; N keyframes; eta: depth damping.
+    Returns:
+        H (N,N,6,6) pose blocks, v (N,6) pose gradient, Eb (N,N,6,P) pose x inverse-depth blocks (pose
+        ``a``, depths of keyframe ``b``), C (N,P) inverse-depth diagonal (plus ``eta``), wv (N,P) its gradient.
+    """
+    P = r.shape[1]
+    J = torch.cat([Ji, Jj], -1)  # both poses of an edge in one (12-column) block: three products, not seven
+    WJ = Wt[..., None] * J
+    Hb = torch.einsum("epki,epkj->eij", WJ, J)  # (E,12,12)
+    vb = torch.einsum("epki,epk->ei", WJ, r)  # (E,12)
+    Ez = torch.einsum("epki,epk->eip", WJ, Jz)  # (E,12,P): poses of i and j x depths of i
+    rows, cols = torch.cat([ii, ii, jj, jj]), torch.cat([ii, jj, ii, jj])
+    blocks = torch.cat([Hb[:, :6, :6], Hb[:, :6, 6:], Hb[:, 6:, :6], Hb[:, 6:, 6:]])
+    zeros = r.new_zeros
+    H = zeros(N, N, 6, 6).index_put((rows, cols), blocks, accumulate=True)
+    v = zeros(N, 6).index_put((torch.cat([ii, jj]),), torch.cat([vb[:, :6], vb[:, 6:]]), accumulate=True)
+    Eb = zeros(N, N, 6, P).index_put((torch.cat([ii, jj]), torch.cat([ii, ii])), torch.cat([Ez[:, :6], Ez[:, 6:]]),
+                                     accumulate=True)
+    C = zeros(N, P).index_put((ii,), (Wt * Jz * Jz).sum(-1), accumulate=True) + eta
+    wv = zeros(N, P).index_put((ii,), (Wt * Jz * r).sum(-1), accumulate=True)
+    return H, v, Eb, C, wv
+
+
 def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor,
              n_fixed: int, target=None, weight=None, feats=None, fweight=None,
              settings: DbaSettings | None = None, disp_obs=None, disp_weight=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,27 +160,7 @@ def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch
     N, h, w = disps.shape
     P = h * w
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
-    WJi = Wt[..., None] * Ji
-    WJj = Wt[..., None] * Jj
-    Hii = torch.einsum("epki,epkj->eij", WJi, Ji)
-    Hij = torch.einsum("epki,epkj->eij", WJi, Jj)
-    Hjj = torch.einsum("epki,epkj->eij", WJj, Jj)
-    vi = torch.einsum("epki,epk->ei", WJi, r)
-    vj = torch.einsum("epki,epk->ei", WJj, r)
-    Ei = torch.einsum("epki,epk->eip", WJi, Jz)  # pose i x depth of i
-    Ej = torch.einsum("epki,epk->eip", WJj, Jz)  # pose j x depth of i
-    Cz = (Wt * Jz * Jz).sum(-1)  # (E,P) depth diagonal
-    wz = (Wt * Jz * r).sum(-1)
-
-    zeros = G.new_zeros
-    H = zeros(N, N, 6, 6).index_put((ii, ii), Hii, accumulate=True)
-    H = H.index_put((ii, jj), Hij, accumulate=True)
-    H = H.index_put((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    H = H.index_put((jj, jj), Hjj, accumulate=True)
-    v = zeros(N, 6).index_put((ii,), vi, accumulate=True).index_put((jj,), vj, accumulate=True)
-    Eb = zeros(N, N, 6, P).index_put((ii, ii), Ei, accumulate=True).index_put((jj, ii), Ej, accumulate=True)
-    C = zeros(N, P).index_put((ii,), Cz, accumulate=True) + s.eta
-    wv = zeros(N, P).index_put((ii,), wz, accumulate=True)
+    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta)
     if disp_obs is not None:
         C = C + disp_weight.reshape(N, P)
         wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
@@ -263,18 +270,7 @@ def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, 
     dt = G.dtype
     # --- visual normal equations on the pose block (as dba_step) ---
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
-    WJi, WJj = Wt[..., None] * Ji, Wt[..., None] * Jj
-    H = G.new_zeros(N, N, 6, 6)
-    H = H.index_put((ii, ii), torch.einsum("epki,epkj->eij", WJi, Ji), accumulate=True)
-    Hij = torch.einsum("epki,epkj->eij", WJi, Jj)
-    H = H.index_put((ii, jj), Hij, accumulate=True).index_put((jj, ii), Hij.transpose(-1, -2), accumulate=True)
-    H = H.index_put((jj, jj), torch.einsum("epki,epkj->eij", WJj, Jj), accumulate=True)
-    v = G.new_zeros(N, 6).index_put((ii,), torch.einsum("epki,epk->ei", WJi, r), accumulate=True)
-    v = v.index_put((jj,), torch.einsum("epki,epk->ei", WJj, r), accumulate=True)
-    Eb = G.new_zeros(N, N, 6, P).index_put((ii, ii), torch.einsum("epki,epk->eip", WJi, Jz), accumulate=True)
-    Eb = Eb.index_put((jj, ii), torch.einsum("epki,epk->eip", WJj, Jz), accumulate=True)
-    C = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * Jz).sum(-1), accumulate=True) + s.eta
-    wv = G.new_zeros(N, P).index_put((ii,), (Wt * Jz * r).sum(-1), accumulate=True)
+    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta)
     if disp_obs is not None:  # RGB-D inverse-depth prior rows, as in dba_step
         C = C + disp_weight.reshape(N, P)
         wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)

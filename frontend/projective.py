@@ -35,31 +35,28 @@ def iproj(disps: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
 
 def proj(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
     """Pixel coordinates (...,2) of homogeneous points (...,4)."""
-    Z = torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
+    Z = _safe_z(X)
     return torch.stack([intr[0] * X[..., 0] / Z + intr[2], intr[1] * X[..., 1] / Z + intr[3]], -1)
 
 
-def proj_jacobian(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
-    """(...,2,4) derivative of :func:`proj` with respect to the homogeneous point."""
-    Z = torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
-    zero = torch.zeros_like(Z)
-    r0 = torch.stack([intr[0] / Z, zero, -intr[0] * X[..., 0] / Z**2, zero], -1)
-    r1 = torch.stack([zero, intr[1] / Z, -intr[1] * X[..., 1] / Z**2, zero], -1)
+def _safe_z(X: torch.Tensor) -> torch.Tensor:
+    return torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
+
+
+def pose_jacobian(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
+    """(...,2,6) derivative of ``proj(exp(xi) X)`` at xi = 0, in closed form.
+
+    The product of d proj / d X (2x4) and d(exp(xi) X)/d xi = ``[[W I, -[X]x], [0, 0]]`` (4x6), written out
+    (DROID's form) rather than multiplied per point: on a training step's small grids the op count, not the
+    arithmetic, is the cost. Checked against numerical differentiation in the tests.
+    """
+    iz = 1.0 / _safe_z(X)
+    x, y, W = X[..., 0] * iz, X[..., 1] * iz, X[..., 3] * iz  # normalised point, inverse depth over z
+    zero = torch.zeros_like(x)
+    fx, fy = intr[0], intr[1]
+    r0 = torch.stack([W, zero, -x * W, -x * y, 1 + x * x, -y], -1) * fx
+    r1 = torch.stack([zero, W, -y * W, -1 - y * y, x * y, x], -1) * fy
     return torch.stack([r0, r1], -2)
-
-
-def point_action_jacobian(X: torch.Tensor) -> torch.Tensor:
-    """(...,4,6) derivative of ``exp(xi) X`` at xi = 0: ``[[W I, -[X]x], [0, 0]]``."""
-    W = X[..., 3]
-    zero = torch.zeros_like(W)
-    x, y, z = X[..., 0], X[..., 1], X[..., 2]
-    rows = [
-        [W, zero, zero, zero, z, -y],
-        [zero, W, zero, -z, zero, x],
-        [zero, zero, W, y, -x, zero],
-        [zero] * 6,
-    ]
-    return torch.stack([torch.stack(r, -1) for r in rows], -2)
 
 
 def projective_transform(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch.Tensor,
@@ -80,9 +77,12 @@ def projective_transform(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tenso
     valid = ((X1[..., 2] > MIN_Z) & (X0[..., 2] > MIN_Z)).to(disps.dtype)
     if not jacobian:
         return coords, valid
-    Jp = proj_jacobian(X1, intr)  # (E,h,w,2,4)
-    Jj = Jp @ point_action_jacobian(X1)  # (E,h,w,2,6)
+    Jj = pose_jacobian(X1, intr)  # (E,h,w,2,6)
     # G_j G_i^-1 exp(-xi_i) = exp(-Ad(G_ij) xi_i) G_j G_i^-1
     Ji = -torch.einsum("ehwab,ebc->ehwac", Jj, lie.adjoint(Gij))
-    Jz = torch.einsum("ehwab,eb->ehwa", Jp, Gij[:, :, 3])
+    # d X1 / d d_i is G_ij's last column (t_ij, 1), through d proj / d X
+    iz = 1.0 / _safe_z(X1)
+    t = Gij[:, None, None, :3, 3]
+    Jz = torch.stack([intr[0] * iz * (t[..., 0] - X1[..., 0] * iz * t[..., 2]),
+                      intr[1] * iz * (t[..., 1] - X1[..., 1] * iz * t[..., 2])], -1)
     return coords, valid, Ji, Jj, Jz

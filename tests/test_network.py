@@ -8,7 +8,9 @@ import torch
 
 from frontend.clip_solver import clip_edges, fm_scale_for, run_clip
 from frontend.net.config import TINY_NET as TINY
-from frontend.net.corr import CorrPyramid
+import torch.nn.functional as F
+
+from frontend.net.corr import CorrPyramid, window_lookup
 from frontend.net.model import DVINet
 from frontend.train.data import make_clip_tensors, synthetic_clip
 from frontend.train.losses import clip_loss
@@ -44,6 +46,33 @@ def test_correlation_lookup_is_feature_dot_product():
     assert torch.allclose(out[0, 4, 4, 5], expected, atol=1e-5)
     expected_right = (f1[0, :, 4, 5] * f2[0, :, 2, 4]).sum() / 8**0.5  # dx = +1 -> channel 5
     assert torch.allclose(out[0, 5, 4, 5], expected_right, atol=1e-5)
+
+
+def test_window_lookup_matches_grid_sample_values_and_gradients():
+    """The gather lookup is bilinear sampling with zero padding: same values and the same gradients (in the
+    maps and in the points) as ``grid_sample`` on the window's points, inside, across and beyond the border."""
+    g = torch.Generator().manual_seed(2)
+    vol = torch.randn(300, 5, 7, dtype=torch.float64, generator=g).requires_grad_()
+    c = torch.rand(300, 2, dtype=torch.float64, generator=g) * torch.tensor([14.0, 11.0]) - 3.5
+    c[:3] = torch.tensor([[3.0, 2.0], [-40.0, 1.0], [2.0, 1e6]], dtype=torch.float64)  # on grid, far out
+    c.requires_grad_()
+    r = 2
+    d = torch.arange(-r, r + 1, dtype=torch.float64)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    pts = c[:, None, None, :] + torch.stack([dx, dy], -1).reshape(1, -1, 1, 2)
+    grid = torch.stack([2 * pts[..., 0] / 6 - 1, 2 * pts[..., 1] / 4 - 1], -1)
+    ref = F.grid_sample(vol[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=True).reshape(300, -1)
+    out = window_lookup(vol, c, r)
+    assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-12)
+    assert out[1].abs().max() == 0 and out[2].abs().max() == 0
+    w = torch.randn(out.shape, dtype=torch.float64, generator=g)
+    ga = torch.autograd.grad((out * w).sum(), (vol, c))
+    gb = torch.autograd.grad((ref * w).sum(), (vol, c))
+    assert torch.allclose(ga[0], gb[0], atol=1e-12)
+    # on a grid line bilinear sampling has a kink: either one-sided slope is right, so row 0 is left out
+    assert torch.allclose(ga[1][1:], gb[1][1:], atol=1e-12)
+    nan = window_lookup(vol.detach(), torch.tensor([[float("nan"), 1.0]], dtype=torch.float64).expand(300, 2), r)
+    assert torch.isfinite(nan).all()
 
 
 def test_fm_schedule():
