@@ -16,6 +16,8 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 
+from .processes import INFERENCE_PRECISIONS
+
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
@@ -255,7 +257,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
-                     global_iterations=args.global_iterations, zero_motion=args.zero_motion)
+                     global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=args.precision)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
@@ -263,7 +265,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
                                         global_iterations=args.global_iterations, solver=args.solver,
-                                        zero_motion=args.zero_motion)
+                                        zero_motion=args.zero_motion, precision=args.precision)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -348,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
     r.add_argument("--onnx", default=None, help="dvi: run the network on onnxruntime from this export folder "
                                                 "(dvi-slam export-onnx; --weights still gives its config)")
+    r.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
+                   help="dvi: the network's layers in float32 (default) or under bfloat16 autocast (bf16, as the "
+                        "shipped weights were trained; auto: bf16 where the CPU has native kernels)")
     r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "

@@ -16,31 +16,46 @@ import numpy as np
 from dvi_common.errors import DataError
 from dvi_common.trajectory_io import TumWriter, write_tum
 
+from .processes import INFERENCE_PRECISIONS
+
 log = logging.getLogger(__name__)
 
 FIRST_VELOCITY_SIGMA = 0.5  # m/s: the first keyframe's velocity is unknown (0 +- this)
 FIRST_ROTATION_SIGMA = 0.05  # rad: levelled by the accelerometer, which also sees the motion's acceleration
 
 
-def load_network(weights: str | None, onnx_dir: str | None = None):
-    """(model, config dict of the training run) from a checkpoint; an untrained network without one."""
+def load_network(weights: str | None, onnx_dir: str | None = None, precision: str = "fp32"):
+    """(model, config dict of the training run) from a checkpoint; an untrained network without one.
+
+    ``precision`` (:data:`dvi_slam.processes.INFERENCE_PRECISIONS`): the torch network's layers in float32
+    (``fp32``), under bf16 autocast (``bf16``, as the shipped weights were trained), or bf16 where the CPU has
+    native kernels (``auto``). onnxruntime runs float32 only.
+    """
     import torch
 
+    from frontend.clip_solver import NetInPrecision, resolve_net_dtype
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
     if weights is None and onnx_dir:
         raise DataError("--onnx needs --weights too (the checkpoint holds the network's configuration)")
+    if precision not in INFERENCE_PRECISIONS:
+        raise DataError(f"precision must be one of {INFERENCE_PRECISIONS}, not {precision!r}")
+    dtype = resolve_net_dtype({"fp32": "off"}.get(precision, precision), torch.device("cpu"))
+    if onnx_dir and precision != "fp32":
+        raise DataError(f"--precision {precision} is for the torch network; onnxruntime runs float32 (--onnx)")
     if weights is None:
         log.warning("no --weights: running an untrained network (results are meaningless)")
         torch.manual_seed(0)
-        return DVINet().eval(), {}
-    model, ck = load_model(weights)
+        model, train_cfg = DVINet().eval(), {}
+    else:
+        model, ck = load_model(weights)
+        train_cfg = ck.get("train_config", {})
     if onnx_dir:
         from frontend.onnx_runtime import OnnxDVINet
 
-        model = OnnxDVINet(onnx_dir, model.cfg)
-    return model, ck.get("train_config", {})
+        return OnnxDVINet(onnx_dir, model.cfg), train_cfg
+    return (model if dtype is None else NetInPrecision(model, dtype)), train_cfg
 
 
 def check_sensors(seq, sensors: str, source) -> None:
@@ -71,7 +86,8 @@ GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
-                       global_iterations: int = 0, solver: str = "lm", zero_motion: bool = True) -> dict:
+                       global_iterations: int = 0, solver: str = "lm", zero_motion: bool = True,
+                       precision: str = "fp32") -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -84,7 +100,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     check_sensors(seq, sensors, seq.name)
     right = seq.cameras[1] if stereo else None
     out.mkdir(parents=True, exist_ok=True)
-    model, _ = load_network(weights, onnx_dir)
+    model, _ = load_network(weights, onnx_dir, precision)
     cam = seq.camera
     fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
                      right_camera=right)

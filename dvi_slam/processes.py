@@ -24,6 +24,9 @@ DVI_SENSORS = SENSORS
 SYSTEMS = ("classic", "dvi")
 DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 PROCESS_REPORT = "process_{}.json"
+INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
+"""``--precision`` of the learned frontend: the network's layers in float32, under bfloat16 autocast, or bf16
+where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_network`."""
 
 
 def _resolution(s: str) -> tuple[int, int] | None:
@@ -148,6 +151,8 @@ def main_frontend(argv=None) -> int:
         p.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
         p.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
         p.add_argument("--onnx", default=None, help="dvi: onnxruntime export folder (dvi-slam export-onnx)")
+        p.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
+                       help="dvi: the network's layers in float32 or under bfloat16 autocast")
         p.add_argument("--global-iterations", type=int, default=0,
                        help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
 
@@ -159,7 +164,7 @@ def main_frontend(argv=None) -> int:
             from .dvi_run import load_network
 
             _check_sensors(args, DVI_SENSORS)
-            model, _ = load_network(args.weights, args.onnx)
+            model, _ = load_network(args.weights, args.onnx, args.precision)
             fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations)
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_frontend(transport, model, seq.camera, fcfg, idle_timeout_s=args.idle_timeout,

@@ -61,6 +61,7 @@ class RunOptions:
     onnx: str | None = None  # dvi: onnxruntime export folder
     global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
     zero_motion: bool = True  # backend: zero-motion updates while the body stands still
+    precision: str = "fp32"  # dvi: the network's layers (frontend.clip_solver.INFERENCE_PRECISIONS)
 
 
 def classic_config(zero_motion: bool = True):
@@ -105,6 +106,7 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
         + (["--weights", opt.weights] if opt.weights else [])
         + (["--onnx", opt.onnx] if opt.onnx else [])
+        + (["--precision", opt.precision] if opt.system == "dvi" else [])
         + (["--global-iterations", str(opt.global_iterations)] if opt.global_iterations else []),
         "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
                           "--realtime", str(opt.realtime), "--system", opt.system]
@@ -215,6 +217,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         duration = float(seq.frame_times[opt.max_frames - 1] - seq.frame_times[0])
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
                "resolution": resolution_text(opt.resolution),
+               **({"precision": opt.precision} if opt.system == "dvi" else {}),
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
                "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),

@@ -65,6 +65,33 @@ def in_precision(net_dtype: torch.dtype | None, out_dtype: torch.dtype, fn, *arg
         return _as(out_dtype, fn(*args, **kwargs))
 
 
+class NetInPrecision:
+    """A network with :class:`frontend.net.model.DVINet`'s inference interface (``cfg``, ``encode``,
+    ``correlation``, ``update``) whose layers run under autocast ``dtype``; every output is float32 again,
+    so the frontend, the correlation volume and the solvers see what a float32 network gives them."""
+
+    def __init__(self, model, dtype: torch.dtype):
+        self.model, self.dtype, self.cfg = model, dtype, model.cfg
+        self.update = _UpdateInPrecision(model.update, dtype)
+
+    def encode(self, images: torch.Tensor, appearance: bool = True):
+        return in_precision(self.dtype, images.dtype, self.model.encode, images, appearance=appearance)
+
+    def correlation(self, enc, ii: torch.Tensor, jj: torch.Tensor):
+        return self.model.correlation(enc, ii, jj)
+
+
+class _UpdateInPrecision:
+    def __init__(self, update, dtype: torch.dtype):
+        self._update, self._dtype = update, dtype
+
+    def static_terms(self, inp: torch.Tensor):
+        return in_precision(self._dtype, inp.dtype, self._update.static_terms, inp)
+
+    def __call__(self, net, inp, corr, motion, static=None):
+        return in_precision(self._dtype, net.dtype, self._update, net, inp, corr, motion, static)
+
+
 def motion_input(coords0: torch.Tensor, coords1: torch.Tensor, target: torch.Tensor | None = None) -> torch.Tensor:
     """The update operator's motion input (E,4,h,w): induced flow ``coords1 - coords0`` and the residual
     ``target - coords1`` of the previous iteration's targets (zero when there are none yet), clamped.

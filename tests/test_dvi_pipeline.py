@@ -96,6 +96,7 @@ def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path)
     m = json.loads(r_seq.stdout.strip().splitlines()[-1])
     assert m["global_keyframe_ate_rmse"] is not None
     assert m["resolution"] == "128x96"  # the default: twice the checkpoint's 64x48 training size
+    assert m["precision"] == "fp32"  # the default network precision
     for name in ("player", "frontend", "backend"):
         assert (tmp_path / "proc" / f"process_{name}.json").is_file()
 
@@ -237,3 +238,34 @@ def test_frontend_feeds_each_edge_its_previous_targets_as_the_residual(sequence)
     coords0 = torch.stack(torch.meshgrid(torch.arange(fe.h), torch.arange(fe.w), indexing="ij")[::-1], -1)
     assert torch.allclose(seen[1][k, 2:].permute(1, 2, 0), first - (coords0 + flow), atol=1e-5)
     assert not torch.equal(fe.hidden[(0, 1)].target, first)  # the targets move on
+
+
+def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path):
+    """``--precision bf16`` wraps the network in autocast: the frontend still gets float32 tensors, near the
+    float32 network's, and a run goes through; onnxruntime (float32 only) refuses it."""
+    from dvi_common.errors import DataError
+    from dvi_slam.dvi_run import load_network
+    from frontend.clip_solver import NetInPrecision
+
+    seq_dir, weights = sequence
+    m32, _ = load_network(str(weights))
+    m16, _ = load_network(str(weights), precision="bf16")
+    assert isinstance(m16, NetInPrecision) and m16.cfg == m32.cfg
+    img = torch.rand(2, 1, 48, 64, generator=torch.Generator().manual_seed(3))
+    e32, e16 = m32.encode(img), m16.encode(img)
+    for a, b in ((e32.fmap, e16.fmap), (e32.inp, e16.inp), (e32.app, e16.app)):
+        assert b.dtype == torch.float32 and torch.allclose(a, b, atol=0.05 * float(a.abs().max()))
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+    corr = m32.correlation(e32, ii, jj)(torch.rand(1, 6, 8, 2) * 6)
+    args = (e32.net0[ii], e32.inp[ii], corr, torch.zeros(1, 4, 6, 8))
+    out32, out16 = m32.update(*args), m16.update(*args, m16.update.static_terms(e32.inp[ii]))
+    for a, b in zip(out32, out16):
+        assert b.dtype == torch.float32 and torch.allclose(a, b, atol=0.05 * float(a.abs().max()) + 1e-3)
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    run_dvi_sequential(seq, tmp_path / "bf16", str(weights), window=4, iterations=1, max_frames=12, precision="bf16")
+    traj = read_tum(tmp_path / "bf16" / "trajectory.tum")
+    assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
+    with pytest.raises(DataError, match="onnxruntime runs float32"):
+        load_network(str(weights), onnx_dir=str(tmp_path), precision="bf16")
+    with pytest.raises(DataError, match="precision must be one of"):
+        load_network(str(weights), precision="fp16")
