@@ -243,9 +243,10 @@ def _run_dvi(args: argparse.Namespace) -> int:
     """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU)."""
     from dvi_common.data.open import open_sequence
 
-    from .dvi_run import check_sensors, load_network, run_dvi_sequential
+    from .dvi_run import check_sensors, load_network, resolve_precision, run_dvi_sequential
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
+    precision = resolve_precision(args.precision, args.onnx)  # before any process starts; metrics record it
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or (DVI_RUN_SCALE * train_cfg.get("width", DVI_RESOLUTION[0]),
                                      DVI_RUN_SCALE * train_cfg.get("height", DVI_RESOLUTION[1]))
@@ -257,7 +258,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
-                     global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=args.precision)
+                     global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=precision)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
@@ -265,7 +266,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
                                         global_iterations=args.global_iterations, solver=args.solver,
-                                        zero_motion=args.zero_motion, precision=args.precision)
+                                        zero_motion=args.zero_motion, precision=precision)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -295,6 +296,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         argv = ["--system", "dvi", "--window", "8", "--out", str(out / f"run_dvi_{sensors}_{args.solver}")]
         argv += ["--weights", args.weights] if args.weights else []
         argv += ["--resolution", resolution_text(args.resolution)] if args.resolution else []
+        argv += ["--precision", args.precision]
     else:
         sensors = args.sensors or "stereo-imu"
         argv = ["--system", "classic", "--resolution", "376x240", "--out", str(out / f"run_{sensors}_{args.solver}")]
@@ -387,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     d.add_argument("--resolution", type=_resolution, default=None,
                    help="dvi: WxH the network runs at (default: twice its training size)")
+    d.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
+                   help="dvi: the network's layers in float32 or under bfloat16 autocast (see run --precision)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

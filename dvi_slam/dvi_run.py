@@ -24,26 +24,41 @@ FIRST_VELOCITY_SIGMA = 0.5  # m/s: the first keyframe's velocity is unknown (0 +
 FIRST_ROTATION_SIGMA = 0.05  # rad: levelled by the accelerometer, which also sees the motion's acceleration
 
 
+def resolve_precision(precision: str, onnx_dir: str | None = None) -> str:
+    """The precision a run's network really uses, ``fp32`` or ``bf16``, from ``--precision``
+    (:data:`dvi_slam.processes.INFERENCE_PRECISIONS`): ``auto`` is bf16 where the CPU has native kernels, and
+    fp32 under onnxruntime (float32 only), which refuses an explicit ``bf16``."""
+    import torch
+
+    from frontend.clip_solver import resolve_net_dtype
+
+    if precision not in INFERENCE_PRECISIONS:
+        raise DataError(f"precision must be one of {INFERENCE_PRECISIONS}, not {precision!r}")
+    if onnx_dir:
+        if precision == "bf16":
+            raise DataError("--precision bf16 is for the torch network; onnxruntime runs float32 (--onnx)")
+        return "fp32"
+    if precision == "auto":
+        return "bf16" if resolve_net_dtype("auto", torch.device("cpu")) is not None else "fp32"
+    return precision
+
+
 def load_network(weights: str | None, onnx_dir: str | None = None, precision: str = "fp32"):
     """(model, config dict of the training run) from a checkpoint; an untrained network without one.
 
-    ``precision`` (:data:`dvi_slam.processes.INFERENCE_PRECISIONS`): the torch network's layers in float32
-    (``fp32``), under bf16 autocast (``bf16``, as the shipped weights were trained), or bf16 where the CPU has
-    native kernels (``auto``). onnxruntime runs float32 only.
+    ``precision`` (see :func:`resolve_precision`): the torch network's layers in float32 (``fp32``), under
+    bf16 autocast (``bf16``, as the shipped weights were trained), or bf16 where the CPU has native kernels
+    (``auto``).
     """
     import torch
 
-    from frontend.clip_solver import NetInPrecision, resolve_net_dtype
+    from frontend.clip_solver import NetInPrecision
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
     if weights is None and onnx_dir:
         raise DataError("--onnx needs --weights too (the checkpoint holds the network's configuration)")
-    if precision not in INFERENCE_PRECISIONS:
-        raise DataError(f"precision must be one of {INFERENCE_PRECISIONS}, not {precision!r}")
-    dtype = resolve_net_dtype({"fp32": "off"}.get(precision, precision), torch.device("cpu"))
-    if onnx_dir and precision != "fp32":
-        raise DataError(f"--precision {precision} is for the torch network; onnxruntime runs float32 (--onnx)")
+    bf16 = resolve_precision(precision, onnx_dir) == "bf16"
     if weights is None:
         log.warning("no --weights: running an untrained network (results are meaningless)")
         torch.manual_seed(0)
@@ -55,7 +70,7 @@ def load_network(weights: str | None, onnx_dir: str | None = None, precision: st
         from frontend.onnx_runtime import OnnxDVINet
 
         return OnnxDVINet(onnx_dir, model.cfg), train_cfg
-    return (model if dtype is None else NetInPrecision(model, dtype)), train_cfg
+    return (NetInPrecision(model, torch.bfloat16) if bf16 else model), train_cfg
 
 
 def check_sensors(seq, sensors: str, source) -> None:

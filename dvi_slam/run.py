@@ -61,7 +61,7 @@ class RunOptions:
     onnx: str | None = None  # dvi: onnxruntime export folder
     global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
     zero_motion: bool = True  # backend: zero-motion updates while the body stands still
-    precision: str = "fp32"  # dvi: the network's layers (frontend.clip_solver.INFERENCE_PRECISIONS)
+    precision: str = "fp32"  # dvi: the network's layers, fp32 | bf16 (dvi_slam.dvi_run.resolve_precision)
 
 
 def classic_config(zero_motion: bool = True):

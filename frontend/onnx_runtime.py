@@ -1,7 +1,7 @@
 """ONNX export of the encoders and the update operator, and an onnxruntime model with DVINet's interface.
 
-The correlation pyramid (a gather over all-pairs volumes) stays in torch: it has no weights and its
-lookup would export as a large grid_sample graph for no gain. ``OnnxDVINet`` therefore offers the same
+The correlation pyramid (all-pairs volumes and a windowed gather) stays in torch: it has no weights, so
+exporting it gains nothing. ``OnnxDVINet`` therefore offers the same
 ``encode`` / ``correlation`` / ``update`` calls as :class:`frontend.net.model.DVINet` and plugs into
 :func:`frontend.clip_solver.run_clip` unchanged.
 """

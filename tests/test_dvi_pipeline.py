@@ -244,7 +244,7 @@ def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path)
     """``--precision bf16`` wraps the network in autocast: the frontend still gets float32 tensors, near the
     float32 network's, and a run goes through; onnxruntime (float32 only) refuses it."""
     from dvi_common.errors import DataError
-    from dvi_slam.dvi_run import load_network
+    from dvi_slam.dvi_run import load_network, resolve_precision
     from frontend.clip_solver import NetInPrecision
 
     seq_dir, weights = sequence
@@ -253,6 +253,7 @@ def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path)
     assert isinstance(m16, NetInPrecision) and m16.cfg == m32.cfg
     img = torch.rand(2, 1, 48, 64, generator=torch.Generator().manual_seed(3))
     e32, e16 = m32.encode(img), m16.encode(img)
+    assert not torch.equal(e32.fmap, e16.fmap)  # it did run in bf16
     for a, b in ((e32.fmap, e16.fmap), (e32.inp, e16.inp), (e32.app, e16.app)):
         assert b.dtype == torch.float32 and torch.allclose(a, b, atol=0.05 * float(a.abs().max()))
     ii, jj = torch.tensor([0]), torch.tensor([1])
@@ -267,5 +268,7 @@ def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path)
     assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
     with pytest.raises(DataError, match="onnxruntime runs float32"):
         load_network(str(weights), onnx_dir=str(tmp_path), precision="bf16")
+    assert resolve_precision("auto", onnx_dir=str(tmp_path)) == "fp32"
+    assert resolve_precision("auto") in ("fp32", "bf16") and resolve_precision("bf16") == "bf16"
     with pytest.raises(DataError, match="precision must be one of"):
         load_network(str(weights), precision="fp16")

@@ -5,11 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from frontend.clip_solver import clip_edges, fm_scale_for, run_clip
 from frontend.net.config import TINY_NET as TINY
-import torch.nn.functional as F
-
 from frontend.net.corr import CorrPyramid, window_lookup
 from frontend.net.model import DVINet
 from frontend.train.data import make_clip_tensors, synthetic_clip
@@ -73,6 +72,10 @@ def test_window_lookup_matches_grid_sample_values_and_gradients():
     assert torch.allclose(ga[1][1:], gb[1][1:], atol=1e-12)
     nan = window_lookup(vol.detach(), torch.tensor([[float("nan"), 1.0]], dtype=torch.float64).expand(300, 2), r)
     assert torch.isfinite(nan).all()
+    # a map one pixel wide (a coarse pyramid level of a tiny image) reads zeros beside its column, as any map
+    column = torch.arange(1.0, 4.0).reshape(1, 3, 1)
+    out = window_lookup(column, torch.tensor([[0.0, 1.0]]), 1).reshape(3, 3)
+    assert torch.equal(out, torch.tensor([[0.0, 1.0, 0.0], [0.0, 2.0, 0.0], [0.0, 3.0, 0.0]]))
 
 
 def test_fm_schedule():

@@ -20,6 +20,8 @@ def window_lookup(vol: torch.Tensor, centre: torch.Tensor, radius: int) -> torch
     points ``centre + (dx, dy)``, ``dx, dy`` in ``-radius..radius``, but the window's offsets are whole
     pixels, so all its points share one pair of bilinear weights. One gather of a (2r+2)^2 patch and two
     blends replace (2r+1)^2 independent four-corner samples (and a scatter of that patch their backward).
+    (On a map one pixel wide or tall, ``grid_sample`` with ``align_corners=True`` cannot normalise that axis
+    and reads the one column everywhere; here that map, like any, reads zeros beside it.)
 
     Args:
         vol: (B,H,W) maps; centre: (B,2) points ``(x, y)`` in the maps' pixels.
