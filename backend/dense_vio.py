@@ -588,7 +588,10 @@ class DenseVioBackend:
         self.values, consumed = self.window.update(n, values, factors, remove)
         gone = [m for m in self.active if not self.values.exists(X(m))]
         for m in gone:
-            del self.by_frame[self.active.pop(m).frame]
+            kf = self.active.pop(m)
+            del self.by_frame[kf.frame]
+            kf.appearance = None  # the global phase has no feature-metric factor; a full-resolution map per
+            # archived keyframe was most of a long run's memory (6 GB over the 1134 keyframes of MH_03)
         for h in consumed:
             src = h - VIS_HANDLE
             if h >= VIS_HANDLE and src in self.active:

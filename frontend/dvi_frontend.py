@@ -105,7 +105,7 @@ class DviFrontend:
         self.T_bc = torch.as_tensor(camera.T_bc, dtype=torch.float32)
         self.keyframes: list[_Keyframe] = []
         self.hidden: dict[tuple[int, int], _EdgeState] = {}  # (frame i, frame j) -> GRU state, last targets
-        self.archive: dict[int, _Keyframe] = {}  # every keyframe (for the global phase; no appearance kept)
+        self.archive: dict[int, _Keyframe] = {}  # every keyframe, with a global phase (no appearance kept)
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
 
@@ -131,7 +131,8 @@ class DviFrontend:
                 return False
             self.keyframe_flow = flow if np.isfinite(flow) else None  # not measured: never "still"
         self.keyframes.append(kf)
-        self.archive[kf.frame] = kf
+        if self.cfg.global_iterations > 0:  # only the global phase reads keyframes that left the window
+            self.archive[kf.frame] = kf
         n = len(self.keyframes)
         for prev in self.keyframes[max(0, n - 1 - self.cfg.radius):n - 1]:
             for a, b in ((prev, kf), (kf, prev)):

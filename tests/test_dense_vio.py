@@ -89,6 +89,26 @@ def test_oracle_correspondences_recover_the_trajectory_through_marginalisation(s
         assert rel < 0.6 * rel0, (f, rel, rel0)
 
 
+def test_keyframes_leaving_the_window_free_their_appearance():
+    """The window's keyframes keep their full-resolution appearance maps for the feature-metric factor; the
+    archive (every keyframe, for the global phase) drops them, so memory does not grow with them."""
+    w = _World(n=8)
+    be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, DenseVioConfig(window=4))
+    rng = np.random.default_rng(0)
+    app = np.zeros((2, w.cam.height, w.cam.width), np.float32)
+    k_imu = 0
+    for k, t in enumerate(w.times):
+        k_imu = w.feed_imu(be, t, k_imu)
+        first = dict(T_wb=w.T_wb[0], velocity=w.vel[0]) if k == 0 else {}
+        be.add_keyframe(k, t, np.full(w.disp[0].shape, DISP_INIT), appearance=app, **first)
+        if k:
+            be.apply_packet(w.packet([int(f) for f in be.state().frame_indices], rng, seq=k))
+    window = {kf.frame for kf in be.active.values()}
+    assert len(window) == 4 and len(be.archive) == 8
+    for kf in be.archive.values():
+        assert (kf.appearance is not None) == (kf.frame in window), kf.frame
+
+
 def test_imu_alone_drifts_without_visual_factors():
     """Control: the same run without packets is much worse, so the visual factors do the work above."""
     w = _World()

@@ -170,9 +170,13 @@ def test_global_graph_links_revisited_places(sequence):
     seq_dir, _ = sequence
     seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
     torch.manual_seed(0)
-    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=1))
+    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=1,
+                                                                         global_iterations=1))
+    vio_only = DviFrontend(fe.model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=1))
     for i in range(6):
         fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+        vio_only.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+    assert sorted(fe.archive) == list(range(6)) and not vio_only.archive  # VIO alone keeps only its window
     # out and back along x: keyframe 5 returns to keyframe 0's place, keyframes 2-3 are 3 m away
     xs = [0.0, 1.5, 3.0, 3.0, 1.5, 0.0]
     T = np.stack([np.eye(4)] * 6)
