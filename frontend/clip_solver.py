@@ -75,13 +75,17 @@ class NetInPrecision:
         self.update = _UpdateInPrecision(model.update, dtype)
 
     def encode(self, images: torch.Tensor, appearance: bool = True):
+        """The encoders on images (N,1,H,W) under autocast; an :class:`frontend.net.model.Encoded` in float32."""
         return in_precision(self.dtype, images.dtype, self.model.encode, images, appearance=appearance)
 
     def correlation(self, enc, ii: torch.Tensor, jj: torch.Tensor):
+        """The correlation pyramid of edges (ii -> jj), from the float32 features (no layers, no autocast)."""
         return self.model.correlation(enc, ii, jj)
 
 
 class _UpdateInPrecision:
+    """The update operator's call interface (``static_terms``, ``__call__``) under autocast, outputs float32."""
+
     def __init__(self, update, dtype: torch.dtype):
         self._update, self._dtype = update, dtype
 
