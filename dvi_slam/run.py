@@ -90,16 +90,13 @@ def _tail(path: Path, n: int = 15) -> str:
         return ""
 
 
-def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
-    """Start the three processes on loopback and wait for the backend to finish; returns wall time info."""
-    out.mkdir(parents=True, exist_ok=True)
-    ns = f"run-{uuid.uuid4().hex[:8]}"
-    ports = dict(zip(PROCESS_NAMES, _free_ports(3)))
-    ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
+def process_argv(dataset: str, out: Path, opt: RunOptions, ns: str, ep: dict[str, str]) -> dict[str, list[str]]:
+    """Command-line arguments of the player, frontend and backend processes of a run (``ep``: each
+    process's listen endpoint by name, ``ns``: the run's zenoh namespace)."""
     base = [dataset, "--sensors", opt.sensors, "--resolution", resolution_text(opt.resolution), "--namespace", ns,
             "--out", str(out),
             "--idle-timeout", str(opt.idle_timeout_s), "--die-with-parent"]
-    argv = {
+    return {
         "backend": base + ["--listen", ep["backend"], "--solver", opt.solver, "--window", str(opt.window),
                            "--system", opt.system] + ([] if opt.zero_motion else ["--no-zero-motion"]),
         "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
@@ -112,6 +109,15 @@ def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
                           "--realtime", str(opt.realtime), "--system", opt.system]
         + ([] if opt.max_frames is None else ["--max-frames", str(opt.max_frames)]),
     }
+
+
+def launch(dataset: str, out: Path, opt: RunOptions) -> dict[str, float]:
+    """Start the three processes on loopback and wait for the backend to finish; returns wall time info."""
+    out.mkdir(parents=True, exist_ok=True)
+    ns = f"run-{uuid.uuid4().hex[:8]}"
+    ports = dict(zip(PROCESS_NAMES, _free_ports(3)))
+    ep = {k: f"tcp/127.0.0.1:{p}" for k, p in ports.items()}
+    argv = process_argv(dataset, out, opt, ns, ep)
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
     t0 = time.time()

@@ -276,3 +276,21 @@ def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path)
     assert resolve_precision("auto") in ("fp32", "bf16") and resolve_precision("bf16") == "bf16"
     with pytest.raises(DataError, match="precision must be one of"):
         load_network(str(weights), precision="fp16")
+
+
+def test_precision_reaches_the_frontend_process(tmp_path):
+    """``run --precision`` in process mode: the frontend's argv carries it and its parser takes it (the child
+    gets as far as opening the dataset, which is missing here: a dataset error, not an argument error)."""
+    from dvi_slam.run import RunOptions, process_argv
+
+    opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", precision="bf16", weights="w.pt")
+    ep = {name: f"tcp/127.0.0.1:{port}" for name, port in (("backend", 1), ("frontend", 2), ("player", 3))}
+    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", ep)["frontend"]
+    assert argv[argv.index("--precision") + 1] == "bf16"
+    r = subprocess.run([sys.executable, "-c", "import sys; from dvi_slam.processes import main_frontend; "
+                        "sys.exit(main_frontend(sys.argv[1:]))", *argv], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not a folder" in r.stderr, r.stderr
+    bad = argv[:argv.index("--precision") + 1] + ["fp16"]
+    r = subprocess.run([sys.executable, "-c", "import sys; from dvi_slam.processes import main_frontend; "
+                        "sys.exit(main_frontend(sys.argv[1:]))", *bad], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
