@@ -120,7 +120,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
 
     from frontend.evaluate_clips import (ClipEvalSettings, dataset_clips, evaluate_clips, settings_for_checkpoint,
                                          synthetic_clips)
-    from frontend.net.model import DVINet
+    from frontend.net.model import ENCODER_STRIDE, DVINet
     from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
     from frontend.train.trainer import load_model
     from frontend.train.weight_average import EMA_KEY
@@ -135,12 +135,17 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         s = ClipEvalSettings(**values)
     if args.edge_radius is not None:
         s.edge_radius = args.edge_radius
+    if args.resolution is not None:
+        if args.resolution[0] % ENCODER_STRIDE or args.resolution[1] % ENCODER_STRIDE:
+            raise SystemExit(f"eval-clips: --resolution must be a multiple of {ENCODER_STRIDE} in both sides")
+        s.width, s.height = args.resolution
     seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
     res["averaged"] = bool(args.weights and not args.raw_weights and ck.get(EMA_KEY) is not None)
     res["dataset"] = args.dataset
+    res["resolution"] = f"{s.width}x{s.height}"
     if args.dataset == "synthetic":
         res["split"], res["first_seed"] = args.split, seed0
     if args.json:
@@ -406,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
+    c.add_argument("--resolution", type=_resolution, default=None,
+                   help="WxH of the clips (a multiple of 8); default: the checkpoint's training size")
     c.add_argument("--edge-radius", type=int, default=None,
                    help="clip graph: edges between frames at most this far apart (default: as trained)")
     c.add_argument("--raw-weights", action="store_true",

@@ -293,6 +293,24 @@ def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
     assert out["held-out"]["first_seed"] == HELD_OUT_SEED_START
     assert out["validation"]["first_seed"] == VALIDATION_SEED_START
     assert out["held-out"]["pose_err_init"] != out["validation"]["pose_err_init"]  # other worlds
+    assert out["held-out"]["resolution"] == "64x48"  # the checkpoint's training size by default
+
+
+def test_eval_clips_resolution_overrides_the_training_size(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1)
+    torch.manual_seed(0)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    base = [sys.executable, "-m", "dvi_slam.cli", "eval-clips", "synthetic", "--weights", str(tmp_path / "run" / "last.pt"),
+            "--clips", "1", "--iters", "1", "--json"]
+    r = subprocess.run(base + ["--resolution", "96x64"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["resolution"] == "96x64"
+    bad = subprocess.run(base + ["--resolution", "90x64"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "multiple of 8" in bad.stderr
 
 
 def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
