@@ -120,11 +120,14 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
     return r, Wt, Ji, Jj, Jz
 
 
-def normal_equations(r, Wt, Ji, Jj, Jz, ii: torch.Tensor, jj: torch.Tensor, N: int, eta: float):
+def normal_equations(r, Wt, Ji, Jj, Jz, ii: torch.Tensor, jj: torch.Tensor, N: int, eta: float,
+                     disp_prior: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
     """Gauss-Newton normal equations of the stacked residual rows (from :func:`linearise`), per keyframe.
 
     Args:
         r, Wt (E,P,K); Ji, Jj (E,P,K,6); Jz (E,P,K); ii, jj (E,) edges; N keyframes; eta: depth damping.
+        disp_prior: RGB-D inverse-depth prior rows ``disp_obs - d``: (disps, disp_obs, disp_weight), each
+            (N,h,w), the information 0 where nothing was measured; None without a depth sensor.
     Returns:
         H (N,N,6,6) pose blocks, v (N,6) pose gradient, Eb (N,N,6,P) pose x inverse-depth blocks (pose
         ``a``, depths of keyframe ``b``), C (N,P) inverse-depth diagonal (plus ``eta``), wv (N,P) its gradient.
@@ -144,6 +147,10 @@ def normal_equations(r, Wt, Ji, Jj, Jz, ii: torch.Tensor, jj: torch.Tensor, N: i
                                      accumulate=True)
     C = zeros(N, P).index_put((ii,), (Wt * Jz * Jz).sum(-1), accumulate=True) + eta
     wv = zeros(N, P).index_put((ii,), (Wt * Jz * r).sum(-1), accumulate=True)
+    if disp_prior is not None:
+        disps, disp_obs, disp_weight = disp_prior
+        C = C + disp_weight.reshape(N, P)
+        wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
     return H, v, Eb, C, wv
 
 
@@ -160,10 +167,8 @@ def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch
     N, h, w = disps.shape
     P = h * w
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
-    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta)
-    if disp_obs is not None:
-        C = C + disp_weight.reshape(N, P)
-        wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
+    prior = None if disp_obs is None else (disps, disp_obs, disp_weight)
+    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta, prior)
 
     nf = N - n_fixed
     Hf = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
@@ -270,10 +275,8 @@ def vi_dba_step(G, disps, vel, bias, intr, ii, jj, n_fixed: int, imu: ImuTerms, 
     dt = G.dtype
     # --- visual normal equations on the pose block (as dba_step) ---
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
-    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta)
-    if disp_obs is not None:  # RGB-D inverse-depth prior rows, as in dba_step
-        C = C + disp_weight.reshape(N, P)
-        wv = wv + (disp_weight * (disp_obs - disps)).reshape(N, P)
+    prior = None if disp_obs is None else (disps, disp_obs, disp_weight)
+    H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta, prior)
     dim = 6 * nf + 9 * N
     Hfull = G.new_zeros(dim, dim)
     Hfull[: 6 * nf, : 6 * nf] = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)

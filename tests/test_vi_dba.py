@@ -100,3 +100,25 @@ def test_vi_dba_gradient_reaches_imu_weight():
     loss = (lie.inv(G)[:, :3, 3] - lie.inv(G_gt)[:, :3, 3]).norm()
     loss.backward()
     assert w_u.grad is not None and torch.isfinite(w_u.grad).all() and w_u.grad.abs().sum() > 0
+
+
+def test_vi_dba_depth_prior_rows_pull_measured_depths():
+    """RGB-D prior rows in the visual-inertial step: a strong prior holds the measured inverse depths at the
+    measurement; zero information everywhere is the step without a prior."""
+    G_gt, d_gt, vel_gt, intr, ii, jj, terms, g = _vi_problem()
+    target, _ = projective_transform(G_gt, d_gt, intr, ii, jj)
+    weight = torch.ones_like(target)
+    disps = d_gt * 0.7
+    bias = torch.zeros(len(G_gt), 6)
+    s = DbaSettings(lm=1e-4, ep=1e-8, eta=1e-8)
+    measured = torch.rand(d_gt.shape, generator=g) < 0.5
+    obs = torch.where(measured, 1.1 * d_gt, torch.zeros_like(d_gt))
+    strong = 1e8 * measured.to(d_gt.dtype)
+    args = (G_gt, disps, vel_gt, bias, intr, ii, jj, 1, terms, target, weight)
+    _, d_prior, _, _ = vi_dba_step(*args, settings=s, disp_obs=obs, disp_weight=strong)
+    assert torch.allclose(d_prior[measured], obs[measured], rtol=1e-4)
+    G0, d0, v0, b0 = vi_dba_step(*args, settings=s)
+    G1, d1, v1, b1 = vi_dba_step(*args, settings=s, disp_obs=obs, disp_weight=torch.zeros_like(d_gt))
+    for a, b in ((G0, G1), (d0, d1), (v0, v1), (b0, b1)):
+        assert torch.allclose(a, b, atol=1e-12)
+    assert not torch.allclose(d_prior[~measured], d0[~measured], atol=1e-6)  # the prior moved the poses too
