@@ -21,13 +21,20 @@ from .processes import INFERENCE_PRECISIONS
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
-DVI_RUN_SCALE = 2
-"""The learned system runs at this multiple of its network's training size unless ``--resolution`` is given.
+DVI_RUN_MIN_WIDTH = 320
+"""Unless ``--resolution`` is given, the learned system runs at the smallest whole multiple of its network's
+training size that is at least this wide (320x192 for a network trained at 160x96 or at 320x192).
 The network is convolutional and the keyframe rule keeps the flow between keyframes inside its training
 range (about a grid pixel) at any size, while a grid pixel is half the angle at twice the size: at 160x96 one
 cell spans about 5 degrees, too coarse to see the gyro bias's tilt drift before gravity leaks into the speed.
 Measured on the replayed MH_03 flight (first 40 s, mono + IMU): ATE 159 m at 160x96, 0.72 m at 320x192; on
 the synthetic sequences and the EuRoC excerpt see the README."""
+
+
+def dvi_run_resolution(train_width: int, train_height: int) -> tuple[int, int]:
+    """Default (width, height) of a learned run for a network trained at ``train_width x train_height``."""
+    scale = max(1, -(-DVI_RUN_MIN_WIDTH // train_width))
+    return scale * train_width, scale * train_height
 
 
 def _resolution(s: str) -> tuple[int, int]:
@@ -253,8 +260,8 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
     precision = resolve_precision(args.precision, args.onnx)  # before any process starts; metrics record it
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
-    resolution = args.resolution or (DVI_RUN_SCALE * train_cfg.get("width", DVI_RESOLUTION[0]),
-                                     DVI_RUN_SCALE * train_cfg.get("height", DVI_RESOLUTION[1]))
+    resolution = args.resolution or dvi_run_resolution(train_cfg.get("width", DVI_RESOLUTION[0]),
+                                                       train_cfg.get("height", DVI_RESOLUTION[1]))
     seq = open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=resolution)
     check_sensors(seq, args.sensors, args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):

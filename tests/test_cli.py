@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from dvi_slam.cli import EXIT_BAD_INPUT
+from dvi_slam.cli import EXIT_BAD_INPUT, dvi_run_resolution
 from dvi_common.data.euroc import EurocSequence
 from dvi_common.trajectory_io import write_tum
 
@@ -100,3 +100,10 @@ def test_demo_runs_end_to_end(tmp_path, system):
     m = json.loads(r.stdout.strip().splitlines()[-1])
     assert m["system"] == system and m["keyframes"] >= 2 and m["ate_rmse"] is not None
     assert m["resolution"] == ("160x96" if system == "dvi" else "376x240")
+
+
+def test_learned_run_resolution_is_the_smallest_multiple_at_least_320_wide():
+    assert dvi_run_resolution(160, 96) == (320, 192)  # the shipped weights: twice their training size
+    assert dvi_run_resolution(320, 192) == (320, 192)  # already wide enough: the training size itself
+    assert dvi_run_resolution(96, 64) == (384, 256)
+    assert dvi_run_resolution(512, 384) == (512, 384)
