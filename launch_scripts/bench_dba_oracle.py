@@ -5,7 +5,10 @@ second, constant inverse depth), the targets are the ground-truth correspondence
 std sigma (grid px, per axis), weighted uniformly; the pose error after the solver is written to JSON. It
 bounds what a network whose flow errors are that large, but uncorrelated, could reach.
 
-    python launch_scripts/bench_dba_oracle.py --clips 12 --sigmas 0.05,0.1,0.2,0.3
+    python launch_scripts/bench_dba_oracle.py --clips 12 --sigmas 0.05,0.1,0.2,0.3 [--resolution 320x192]
+
+At another ``--resolution`` the clips are rendered at that size (the generator's flow range in grid pixels
+of that size), so a grid pixel is a smaller angle and a frame has more grid points.
 """
 
 from __future__ import annotations
@@ -46,10 +49,12 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=12)
     ap.add_argument("--sigmas", default="0.05,0.1,0.2,0.3", help="comma-separated noise std (grid px)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--resolution", default="160x96", help="WxH of the clips (multiples of 8)")
     ap.add_argument("--out", default="logs/dba_oracle.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    clips = synthetic_clips(ClipEvalSettings(clips=args.clips))
+    width, height = (int(v) for v in args.resolution.lower().split("x"))
+    clips = synthetic_clips(ClipEvalSettings(clips=args.clips, width=width, height=height))
     gen = torch.Generator().manual_seed(NOISE_SEED)
     rows = []
     for sigma in (float(x) for x in args.sigmas.split(",")):
@@ -60,7 +65,8 @@ def main() -> None:
         print(f"sigma {sigma}: {rows[-1]['pose_err_init']:.3f} -> {rows[-1]['pose_err_final']:.3f} m "
               f"({rows[-1]['reduction']:.1f}x)", flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"clips": args.clips, "rows": rows}, indent=2))
+    summary = {"clips": args.clips, "resolution": f"{width}x{height}", "rows": rows}
+    Path(args.out).write_text(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":

@@ -313,6 +313,23 @@ def test_eval_clips_resolution_overrides_the_training_size(tmp_path):
     assert bad.returncode != 0 and "multiple of 8" in bad.stderr
 
 
+def test_bench_dba_oracle_at_another_resolution(tmp_path):
+    """The oracle (ground-truth correspondences + noise, no network) reduces the error and records its size."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "launch_scripts" / "bench_dba_oracle.py"
+    out = tmp_path / "oracle.json"
+    r = subprocess.run([sys.executable, str(script), "--clips", "1", "--sigmas", "0.05", "--resolution", "96x64",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    assert res["resolution"] == "96x64"
+    assert res["rows"][0]["pose_err_final"] < 0.5 * res["rows"][0]["pose_err_init"]
+
+
 def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
     import json
     import subprocess
