@@ -21,9 +21,11 @@ from .processes import INFERENCE_PRECISIONS
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
-DVI_RUN_MIN_WIDTH = 320
-"""Unless ``--resolution`` is given, the learned system runs at the smallest whole multiple of its network's
-training size that is at least this wide (320x192 for a network trained at 160x96 or at 320x192).
+DVI_RUN_SCALE = 2
+DVI_RUN_SCALE_BELOW_WIDTH = 320
+"""Unless ``--resolution`` is given, the learned system runs at twice its network's training size when the
+network was trained narrower than 320 pixels (320x192 for the shipped 160x96 weights), else at the training
+size itself (a network trained at 320x192 runs at 320x192, not 640x384).
 The network is convolutional and the keyframe rule keeps the flow between keyframes inside its training
 range (about a grid pixel) at any size, while a grid pixel is half the angle at twice the size: at 160x96 one
 cell spans about 5 degrees, too coarse to see the gyro bias's tilt drift before gravity leaks into the speed.
@@ -33,7 +35,7 @@ the synthetic sequences and the EuRoC excerpt see the README."""
 
 def dvi_run_resolution(train_width: int, train_height: int) -> tuple[int, int]:
     """Default (width, height) of a learned run for a network trained at ``train_width x train_height``."""
-    scale = max(1, -(-DVI_RUN_MIN_WIDTH // train_width))
+    scale = DVI_RUN_SCALE if train_width < DVI_RUN_SCALE_BELOW_WIDTH else 1
     return scale * train_width, scale * train_height
 
 

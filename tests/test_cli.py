@@ -102,8 +102,8 @@ def test_demo_runs_end_to_end(tmp_path, system):
     assert m["resolution"] == ("160x96" if system == "dvi" else "376x240")
 
 
-def test_learned_run_resolution_is_the_smallest_multiple_at_least_320_wide():
+def test_learned_run_resolution_doubles_only_networks_trained_below_320_wide():
     assert dvi_run_resolution(160, 96) == (320, 192)  # the shipped weights: twice their training size
+    assert dvi_run_resolution(64, 48) == (128, 96)
     assert dvi_run_resolution(320, 192) == (320, 192)  # already wide enough: the training size itself
-    assert dvi_run_resolution(96, 64) == (384, 256)
     assert dvi_run_resolution(512, 384) == (512, 384)
