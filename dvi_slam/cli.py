@@ -21,11 +21,12 @@ from .processes import INFERENCE_PRECISIONS
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train_cpu.yaml)
-DVI_RUN_SCALE = 2
+DVI_RUN_SCALE = 2  # the learned run's size over its network's training size, for narrow networks (below)
 DVI_RUN_SCALE_BELOW_WIDTH = 320
 """Unless ``--resolution`` is given, the learned system runs at twice its network's training size when the
 network was trained narrower than 320 pixels (320x192 for the shipped 160x96 weights), else at the training
-size itself (a network trained at 320x192 runs at 320x192, not 640x384).
+size itself (a network trained at 320x192 runs at 320x192, not 640x384). The rule jumps at the threshold (a
+312-wide network runs 624 wide, a 320-wide one 320 wide): it is about cell angle, not a size to reach.
 The network is convolutional and the keyframe rule keeps the flow between keyframes inside its training
 range (about a grid pixel) at any size, while a grid pixel is half the angle at twice the size: at 160x96 one
 cell spans about 5 degrees, too coarse to see the gyro bias's tilt drift before gravity leaks into the speed.
@@ -44,6 +45,8 @@ def _resolution(s: str) -> tuple[int, int]:
         w, h = (int(v) for v in s.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError("resolution must look like 376x240") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"resolution must be positive (got {s})")
     return w, h
 
 
@@ -134,6 +137,9 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     from frontend.train.trainer import load_model
     from frontend.train.weight_average import EMA_KEY
 
+    if args.resolution is not None and (args.resolution[0] % ENCODER_STRIDE or args.resolution[1] % ENCODER_STRIDE):
+        raise DataError(f"eval-clips: --resolution must be a multiple of {ENCODER_STRIDE} in both sides "
+                        f"(got {args.resolution[0]}x{args.resolution[1]})")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
     if args.weights:
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
@@ -145,13 +151,12 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     if args.edge_radius is not None:
         s.edge_radius = args.edge_radius
     if args.resolution is not None:
-        if args.resolution[0] % ENCODER_STRIDE or args.resolution[1] % ENCODER_STRIDE:
-            raise SystemExit(f"eval-clips: --resolution must be a multiple of {ENCODER_STRIDE} in both sides")
         s.width, s.height = args.resolution
     seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
     res["weights"] = args.weights or "untrained"
+    res["step"] = ck.get("step") if args.weights else None  # the checkpoint's training step (files move on)
     res["averaged"] = bool(args.weights and not args.raw_weights and ck.get(EMA_KEY) is not None)
     res["dataset"] = args.dataset
     res["resolution"] = f"{s.width}x{s.height}"

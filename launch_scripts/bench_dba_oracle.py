@@ -23,6 +23,7 @@ import torch
 from frontend.clip_solver import grid_intrinsics
 from frontend.dba import DbaSettings, dba_step
 from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
+from frontend.net.model import ENCODER_STRIDE
 from frontend.train.losses import free_pose_translation_error
 
 SOLVER_STEPS = 30  # as many DBA steps as 15 iterations of 2 in the clip loop
@@ -44,17 +45,34 @@ def oracle(clips, sigma: float, gen: torch.Generator) -> tuple[list[float], list
     return init, final
 
 
+def clip_size(text: str, ap: argparse.ArgumentParser) -> tuple[int, int]:
+    """(width, height) from ``WxH``, both positive multiples of the encoder stride (else a usage error)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        ap.error(f"--resolution must look like 320x192 (got {text})")
+    if w <= 0 or h <= 0 or w % ENCODER_STRIDE or h % ENCODER_STRIDE:
+        ap.error(f"--resolution must be positive multiples of {ENCODER_STRIDE} (got {text})")
+    return w, h
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--clips", type=int, default=12)
     ap.add_argument("--sigmas", default="0.05,0.1,0.2,0.3", help="comma-separated noise std (grid px)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--resolution", default="160x96", help="WxH of the clips (multiples of 8)")
-    ap.add_argument("--out", default="logs/dba_oracle.json")
+    ap.add_argument("--resolution", default=None,
+                    help="WxH of the clips, multiples of 8 (default: the clip evaluation's, 160x96)")
+    ap.add_argument("--out", default=None,
+                    help="JSON file (default: logs/dba_oracle.json, logs/dba_oracle_WxH.json at another size)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    width, height = (int(v) for v in args.resolution.lower().split("x"))
-    clips = synthetic_clips(ClipEvalSettings(clips=args.clips, width=width, height=height))
+    s = ClipEvalSettings(clips=args.clips)
+    if args.resolution is not None:
+        s.width, s.height = clip_size(args.resolution, ap)
+    default_out = "logs/dba_oracle.json" if args.resolution is None else f"logs/dba_oracle_{s.width}x{s.height}.json"
+    out = args.out or default_out
+    clips = synthetic_clips(s)
     gen = torch.Generator().manual_seed(NOISE_SEED)
     rows = []
     for sigma in (float(x) for x in args.sigmas.split(",")):
@@ -64,9 +82,9 @@ def main() -> None:
                      "reduction": float(np.mean(init) / np.mean(final))})
         print(f"sigma {sigma}: {rows[-1]['pose_err_init']:.3f} -> {rows[-1]['pose_err_final']:.3f} m "
               f"({rows[-1]['reduction']:.1f}x)", flush=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    summary = {"clips": args.clips, "resolution": f"{width}x{height}", "rows": rows}
-    Path(args.out).write_text(json.dumps(summary, indent=2))
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    summary = {"clips": args.clips, "resolution": f"{s.width}x{s.height}", "rows": rows}
+    Path(out).write_text(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":

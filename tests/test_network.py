@@ -301,16 +301,23 @@ def test_eval_clips_resolution_overrides_the_training_size(tmp_path):
     import subprocess
     import sys
 
+    from dvi_slam.cli import EXIT_BAD_INPUT
+
     cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=1, edge_radius=1)
     torch.manual_seed(0)
     Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
     base = [sys.executable, "-m", "dvi_slam.cli", "eval-clips", "synthetic", "--weights", str(tmp_path / "run" / "last.pt"),
             "--clips", "1", "--iters", "1", "--json"]
-    r = subprocess.run(base + ["--resolution", "96x64"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["resolution"] == "96x64"
+    out = {}
+    for size in ("64x48", "96x64"):
+        r = subprocess.run(base + ["--resolution", size], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[size] = json.loads(r.stdout)
+        assert out[size]["resolution"] == size and out[size]["step"] == 1
+    # the same world seeds rendered at another size: other images, another frame step, another clip
+    assert out["96x64"]["flow_epe_init"] != out["64x48"]["flow_epe_init"]
     bad = subprocess.run(base + ["--resolution", "90x64"], capture_output=True, text=True, timeout=300)
-    assert bad.returncode != 0 and "multiple of 8" in bad.stderr
+    assert bad.returncode == EXIT_BAD_INPUT and "multiple of 8" in bad.stderr
 
 
 def test_bench_dba_oracle_at_another_resolution(tmp_path):
@@ -321,13 +328,20 @@ def test_bench_dba_oracle_at_another_resolution(tmp_path):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "launch_scripts" / "bench_dba_oracle.py"
-    out = tmp_path / "oracle.json"
-    r = subprocess.run([sys.executable, str(script), "--clips", "1", "--sigmas", "0.05", "--resolution", "96x64",
-                        "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    res = json.loads(out.read_text())
-    assert res["resolution"] == "96x64"
-    assert res["rows"][0]["pose_err_final"] < 0.5 * res["rows"][0]["pose_err_init"]
+    res = {}
+    for size in ("96x64", "128x96"):
+        out = tmp_path / f"oracle_{size}.json"
+        r = subprocess.run([sys.executable, str(script), "--clips", "1", "--sigmas", "0.05", "--resolution", size,
+                            "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        res[size] = json.loads(out.read_text())
+        assert res[size]["resolution"] == size
+        assert res[size]["rows"][0]["pose_err_final"] < 0.5 * res[size]["rows"][0]["pose_err_init"]
+    # another size renders other images and grids: the same run would give the same answer
+    assert res["128x96"]["rows"][0]["pose_err_final"] != res["96x64"]["rows"][0]["pose_err_final"]
+    bad = subprocess.run([sys.executable, str(script), "--resolution", "90x64", "--out", str(tmp_path / "x.json")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "multiple of 8" in bad.stderr
 
 
 def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):

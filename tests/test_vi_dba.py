@@ -121,4 +121,4 @@ def test_vi_dba_depth_prior_rows_pull_measured_depths():
     G1, d1, v1, b1 = vi_dba_step(*args, settings=s, disp_obs=obs, disp_weight=torch.zeros_like(d_gt))
     for a, b in ((G0, G1), (d0, d1), (v0, v1), (b0, b1)):
         assert torch.allclose(a, b, atol=1e-12)
-    assert not torch.allclose(d_prior[~measured], d0[~measured], atol=1e-6)  # the prior moved the poses too
+    assert not torch.allclose(d_prior[~measured], d0[~measured], atol=1e-6)  # and, through the poses, the rest
