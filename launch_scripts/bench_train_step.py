@@ -3,7 +3,7 @@
 Also the median of each phase (clip generation, forward, backward, optimiser).
 
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
-       [--threads 2] [--stage 1] [--autocast off|bf16] [--out logs/bench_train_step.json]
+       [--threads 2] [--stage 1] [--autocast off|bf16] [--resolution WxH] [--out logs/bench_train_step.json]
 The first two steps (allocation warm-up) are excluded from the median.
 """
 
@@ -33,10 +33,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--stage", type=int, default=1)
     ap.add_argument("--autocast", default=None, help="override the config's autocast (off | bf16)")
+    ap.add_argument("--resolution", default=None, help="WxH clips instead of the config's size, e.g. 320x192")
     ap.add_argument("--out", default="logs/bench_train_step.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     net_d, train_d = load_config_file(args.config)
+    if args.resolution:
+        train_d = {**train_d, **dict(zip(("width", "height"), (int(v) for v in args.resolution.lower().split("x"))))}
     cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
                              autocast=args.autocast, validate_every=0)  # the step alone, no validation clips
     times, phases = [], []
