@@ -116,6 +116,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         import torch.distributed as dist
 
         dist.barrier()  # every rank done (rank 0's last checkpoint written) before the group is torn down
+        trainer.release_distributed()
         dist.destroy_process_group()
         if not trainer.dist.is_main:
             return 0

@@ -351,6 +351,15 @@ class Trainer:
             save_checkpoint(self.out / "last.pt", self.model, self.opt, self.sched, self.step, self.net_cfg, self.cfg,
                             extra)
 
+    def release_distributed(self) -> None:
+        """Drop the DistributedDataParallel wrapper (its reducer holds the process group) before the group is
+        destroyed: a reducer left for interpreter shutdown can abort the process on gloo's worker threads."""
+        import gc
+
+        if self.dist.enabled and not isinstance(self.forward, ClipForward):
+            self.forward = self.forward.module
+            gc.collect()
+
     def _time_is_up(self, t_start: float, max_seconds: float | None) -> bool:
         """Whether to stop for ``max_seconds``; decided by rank 0 for every rank (they must stop together)."""
         if max_seconds is None:
