@@ -40,7 +40,8 @@ def dvi_run_resolution(train_width: int, train_height: int) -> tuple[int, int]:
     return scale * train_width, scale * train_height
 
 
-def _resolution(s: str) -> tuple[int, int]:
+def parse_resolution(s: str) -> tuple[int, int]:
+    """``WxH`` -> (width, height), both positive: an argparse ``type`` (usage error otherwise)."""
     try:
         w, h = (int(v) for v in s.lower().split("x"))
     except ValueError:
@@ -353,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("dataset")
     i.add_argument("--json", action="store_true", help="one JSON object on stdout")
     i.add_argument("--mono", action="store_true", help="read the first camera only")
-    i.add_argument("--resolution", type=_resolution, default=None, help="WxH to resize to, e.g. 376x240")
+    i.add_argument("--resolution", type=parse_resolution, default=None, help="WxH to resize to, e.g. 376x240")
     i.set_defaults(func=cmd_info)
 
     e = sub.add_parser("eval", help="ATE / RPE of a trajectory against ground truth (evo)")
@@ -386,7 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--window", type=int, default=10, help="keyframes in the sliding window")
     r.add_argument("--no-zero-motion", dest="zero_motion", action="store_false",
                    help="no zero-motion updates (no-motion and zero-velocity factors while the body stands still)")
-    r.add_argument("--resolution", type=_resolution, default=None,
+    r.add_argument("--resolution", type=parse_resolution, default=None,
                    help="WxH (default: 376x240 for classic, twice the network's training size for dvi)")
     r.add_argument("--out", required=True, help="folder for trajectory.tum, metrics.json, plot, logs")
     r.add_argument("--sequential", action="store_true", help="one process, one thread (deterministic)")
@@ -407,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
-    d.add_argument("--resolution", type=_resolution, default=None,
+    d.add_argument("--resolution", type=parse_resolution, default=None,
                    help="dvi: WxH the network runs at (default: twice its training size)")
     d.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
                    help="dvi: the network's layers in float32 or under bfloat16 autocast (see run --precision)")
@@ -426,7 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
-    c.add_argument("--resolution", type=_resolution, default=None,
+    c.add_argument("--resolution", type=parse_resolution, default=None,
                    help="WxH of the clips (a multiple of 8); default: the checkpoint's training size")
     c.add_argument("--edge-radius", type=int, default=None,
                    help="clip graph: edges between frames at most this far apart (default: as trained)")

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dvi_slam.cli import parse_resolution
 from frontend.clip_solver import grid_intrinsics
 from frontend.dba import DbaSettings, dba_step
 from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
@@ -45,15 +46,11 @@ def oracle(clips, sigma: float, gen: torch.Generator) -> tuple[list[float], list
     return init, final
 
 
-def clip_size(text: str, ap: argparse.ArgumentParser) -> tuple[int, int]:
-    """(width, height) from ``WxH``, both positive multiples of the encoder stride (else a usage error)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        ap.error(f"--resolution must look like 320x192 (got {text})")
-    if w <= 0 or h <= 0 or w % ENCODER_STRIDE or h % ENCODER_STRIDE:
-        ap.error(f"--resolution must be positive multiples of {ENCODER_STRIDE} (got {text})")
-    return w, h
+def check_clip_size(size: tuple[int, int], ap: argparse.ArgumentParser) -> tuple[int, int]:
+    """``size`` (width, height) when both are multiples of the encoder stride, else a usage error."""
+    if size[0] % ENCODER_STRIDE or size[1] % ENCODER_STRIDE:
+        ap.error(f"--resolution must be positive multiples of {ENCODER_STRIDE} (got {size[0]}x{size[1]})")
+    return size
 
 
 def main() -> None:
@@ -61,7 +58,7 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=12)
     ap.add_argument("--sigmas", default="0.05,0.1,0.2,0.3", help="comma-separated noise std (grid px)")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--resolution", default=None,
+    ap.add_argument("--resolution", type=parse_resolution, default=None,
                     help="WxH of the clips, multiples of 8 (default: the clip evaluation's, 160x96)")
     ap.add_argument("--out", default=None,
                     help="JSON file (default: logs/dba_oracle.json, logs/dba_oracle_WxH.json at another size)")
@@ -69,7 +66,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     s = ClipEvalSettings(clips=args.clips)
     if args.resolution is not None:
-        s.width, s.height = clip_size(args.resolution, ap)
+        s.width, s.height = check_clip_size(args.resolution, ap)
     default_out = "logs/dba_oracle.json" if args.resolution is None else f"logs/dba_oracle_{s.width}x{s.height}.json"
     out = args.out or default_out
     clips = synthetic_clips(s)

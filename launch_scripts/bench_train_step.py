@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from dvi_slam.cli import parse_resolution
 from frontend.clip_solver import clip_edges
 from frontend.net.config import net_config_from
 from frontend.train.trainer import Trainer, load_config_file, train_config_from
@@ -33,13 +34,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--stage", type=int, default=1)
     ap.add_argument("--autocast", default=None, help="override the config's autocast (off | bf16)")
-    ap.add_argument("--resolution", default=None, help="WxH clips instead of the config's size, e.g. 320x192")
+    ap.add_argument("--resolution", type=parse_resolution, default=None,
+                    help="WxH clips instead of the config's size, e.g. 320x192")
     ap.add_argument("--out", default="logs/bench_train_step.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     net_d, train_d = load_config_file(args.config)
     if args.resolution:
-        train_d = {**train_d, **dict(zip(("width", "height"), (int(v) for v in args.resolution.lower().split("x"))))}
+        train_d = {**train_d, "width": args.resolution[0], "height": args.resolution[1]}
     cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
                              autocast=args.autocast, validate_every=0)  # the step alone, no validation clips
     times, phases = [], []
