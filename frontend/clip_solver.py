@@ -41,6 +41,16 @@ def resolve_net_dtype(mode: str, device: torch.device) -> torch.dtype | None:
     return NET_DTYPES[mode]
 
 
+def use_fast_layout(model: torch.nn.Module, device: torch.device, dtype: torch.dtype | None) -> torch.nn.Module:
+    """``model`` (in place) with its weights in channels-last memory layout where that is faster: on a CPU
+    under bf16 autocast, where oneDNN's convolutions otherwise reorder every input and weight (the default
+    model's training step 1.60 -> 1.32 s on 2 cores, ``logs/bench_train_step_layout.json``; float32 is level,
+    so it stays as it is). The same values either way; only the strides change."""
+    if device.type == "cpu" and dtype is not None:
+        model.to(memory_format=torch.channels_last)
+    return model
+
+
 def net_precision(device: torch.device, dtype: torch.dtype | None):
     """Autocast context for the network's layers (``dtype`` None: full precision, a no-op)."""
     return torch.autocast(device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
@@ -72,6 +82,9 @@ class NetInPrecision:
 
     def __init__(self, model, dtype: torch.dtype):
         self.model, self.dtype, self.cfg = model, dtype, model.cfg
+        param = next(model.parameters(), None)
+        if param is not None:
+            use_fast_layout(model, param.device, dtype)
         self.update = _UpdateInPrecision(model.update, dtype)
 
     def encode(self, images: torch.Tensor, appearance: bool = True):

@@ -249,6 +249,31 @@ def test_bf16_network_layers_stay_close_to_full_precision():
         train_config_from({"autocast": "fp8"})
 
 
+def test_fast_layout_changes_strides_not_values():
+    from frontend.clip_solver import NetInPrecision, use_fast_layout
+
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    clip = synthetic_clip(11, 96, 64, n_frames=3, edge_radius=1)
+    args = (clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 2)
+    with torch.no_grad():
+        before = run_clip(m, *args)
+        use_fast_layout(m, torch.device("cpu"), None)  # float32: left as it is
+        assert m.update.gru.convz.weight.is_contiguous()
+        use_fast_layout(m, torch.device("cpu"), torch.bfloat16)
+        w = m.update.gru.convz.weight
+        assert not w.is_contiguous() and w.is_contiguous(memory_format=torch.channels_last)
+        after = run_clip(m, *args)
+        wrapped = NetInPrecision(DVINet(TINY), torch.bfloat16)  # the wrapper converts its (CPU) network too
+        assert wrapped.model.fnet.stem[0].weight.is_contiguous(memory_format=torch.channels_last)
+    for a, b in zip(before.states, after.states):
+        assert torch.allclose(a.target, b.target, atol=1e-4) and torch.allclose(a.w_r, b.w_r, atol=1e-5)
+    state = m.state_dict()  # a checkpoint of a converted network loads into a plain one
+    plain = DVINet(TINY)
+    plain.load_state_dict(state)
+    assert torch.equal(plain.update.gru.convz.weight, m.update.gru.convz.weight)
+
+
 def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     import json
     import subprocess

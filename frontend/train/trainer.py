@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..clip_solver import resolve_net_dtype, run_clip
+from ..clip_solver import resolve_net_dtype, run_clip, use_fast_layout
 from ..device import resolve_device
 from ..evaluate_clips import ClipEvalSettings
 from ..net.config import NetConfig, load_yaml, net_config_from
@@ -205,6 +205,7 @@ class Trainer:
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
             self.model.load_state_dict(upgrade_state_dict(checkpoint_weights(prev)))
         self.model.to(self.device)
+        use_fast_layout(self.model, self.device, self.net_dtype)  # before the optimiser takes the parameters
         params = set_trainable(self.model, train_cfg.stage)
         self.dist = init_from_env(self.device)
         self.forward = ClipForward(self.model, self._clip_loss)
