@@ -17,6 +17,7 @@ from pathlib import Path
 from dvi_common.errors import DataError
 
 from .processes import INFERENCE_PRECISIONS
+from .resolution import parse_resolution
 
 EXIT_BAD_INPUT = 2
 CLASSIC_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
@@ -38,17 +39,6 @@ def dvi_run_resolution(train_width: int, train_height: int) -> tuple[int, int]:
     """Default (width, height) of a learned run for a network trained at ``train_width x train_height``."""
     scale = DVI_RUN_SCALE if train_width < DVI_RUN_SCALE_BELOW_WIDTH else 1
     return scale * train_width, scale * train_height
-
-
-def parse_resolution(s: str) -> tuple[int, int]:
-    """``WxH`` -> (width, height), both positive: an argparse ``type`` (usage error otherwise)."""
-    try:
-        w, h = (int(v) for v in s.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError("resolution must look like 376x240") from None
-    if w <= 0 or h <= 0:
-        raise argparse.ArgumentTypeError(f"resolution must be positive (got {s})")
-    return w, h
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
@@ -139,9 +129,11 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     from frontend.train.trainer import load_model
     from frontend.train.weight_average import EMA_KEY
 
-    if args.resolution is not None and (args.resolution[0] % ENCODER_STRIDE or args.resolution[1] % ENCODER_STRIDE):
-        raise DataError(f"eval-clips: --resolution must be a multiple of {ENCODER_STRIDE} in both sides "
-                        f"(got {args.resolution[0]}x{args.resolution[1]})")
+    from .resolution import stride_error
+
+    bad_size = stride_error(args.resolution, ENCODER_STRIDE) if args.resolution is not None else None
+    if bad_size:
+        raise DataError(f"eval-clips: {bad_size}")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
     if args.weights:
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
@@ -301,7 +293,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Generate the built-in synthetic sequence (once) and run the classic (default) or the learned system."""
-    from .processes import resolution_text
+    from .resolution import resolution_text
 
     out = Path(args.out)
     seq_dir = out / f"synth_seed{args.seed}_{args.motion}"

@@ -18,6 +18,8 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 
+from .resolution import parse_resolution_or_native
+
 SENSORS = ("stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu")
 CLASSIC_SENSORS = ("stereo-imu", "mono-imu")
 DVI_SENSORS = SENSORS
@@ -29,23 +31,11 @@ INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
 where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_network`."""
 
 
-def _resolution(s: str) -> tuple[int, int] | None:
-    if s.lower() == "native":
-        return None
-    w, h = (int(v) for v in s.lower().split("x"))
-    return w, h
-
-
-def resolution_text(resolution: tuple[int, int] | None) -> str:
-    """``WxH`` (or ``native`` for None): the form ``--resolution`` takes and ``metrics.json`` records."""
-    return "native" if resolution is None else f"{resolution[0]}x{resolution[1]}"
-
-
 def common_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog)
     p.add_argument("dataset", help="dataset folder (EuRoC ASL, TartanAir, TUM RGB-D)")
     p.add_argument("--sensors", choices=SENSORS, default="stereo-imu")
-    p.add_argument("--resolution", type=_resolution, default=DEFAULT_RESOLUTION,
+    p.add_argument("--resolution", type=parse_resolution_or_native, default=DEFAULT_RESOLUTION,
                    help="WxH images are resized to (or 'native')")
     p.add_argument("--namespace", default="default", help="zenoh key prefix of this run")
     p.add_argument("--listen", action="append", default=None,

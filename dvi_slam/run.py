@@ -22,7 +22,8 @@ import numpy as np
 from dvi_common.errors import DataError
 from dvi_common.trajectory_io import TumWriter, read_tum, write_tum
 
-from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT, resolution_text
+from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT
+from .resolution import resolution_text
 
 log = logging.getLogger(__name__)
 

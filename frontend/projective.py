@@ -14,6 +14,8 @@ from . import lie_torch as lie
 
 MIN_Z = 0.1
 """Points whose homogeneous z falls below this in the target camera are invalid (behind / too close)."""
+MIN_ABS_Z = 1e-6
+"""Projection divides by at least this |z| (invalid points, masked by ``valid``, still get finite values)."""
 
 
 def coords_grid(h: int, w: int, dtype=torch.float32, device=None) -> torch.Tensor:
@@ -33,24 +35,27 @@ def iproj(disps: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
     return torch.stack([x.expand_as(disps), y.expand_as(disps), ones, disps], -1)
 
 
-def proj(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
-    """Pixel coordinates (...,2) of homogeneous points (...,4)."""
-    Z = _safe_z(X)
-    return torch.stack([intr[0] * X[..., 0] / Z + intr[2], intr[1] * X[..., 1] / Z + intr[3]], -1)
+def proj(X: torch.Tensor, intr: torch.Tensor, iz: torch.Tensor | None = None) -> torch.Tensor:
+    """Pixel coordinates (...,2) of homogeneous points (...,4); ``iz`` (...) is :func:`inverse_z` of ``X`` when
+    the caller has it already."""
+    iz = inverse_z(X) if iz is None else iz
+    return torch.stack([intr[0] * X[..., 0] * iz + intr[2], intr[1] * X[..., 1] * iz + intr[3]], -1)
 
 
-def _safe_z(X: torch.Tensor) -> torch.Tensor:
-    return torch.where(X[..., 2].abs() < 1e-6, torch.full_like(X[..., 2], 1e-6), X[..., 2])
+def inverse_z(X: torch.Tensor) -> torch.Tensor:
+    """1 / z of homogeneous points X (...,4), with |z| below ``MIN_ABS_Z`` replaced by ``MIN_ABS_Z`` (finite)."""
+    z = X[..., 2]
+    return 1.0 / torch.where(z.abs() < MIN_ABS_Z, torch.full_like(z, MIN_ABS_Z), z)
 
 
-def pose_jacobian(X: torch.Tensor, intr: torch.Tensor) -> torch.Tensor:
+def pose_jacobian(X: torch.Tensor, intr: torch.Tensor, iz: torch.Tensor | None = None) -> torch.Tensor:
     """(...,2,6) derivative of ``proj(exp(xi) X)`` at xi = 0, in closed form.
 
     The product of d proj / d X (2x4) and d(exp(xi) X)/d xi = ``[[W I, -[X]x], [0, 0]]`` (4x6), written out
     (DROID's form) rather than multiplied per point: on a training step's small grids the op count, not the
-    arithmetic, is the cost. Checked against numerical differentiation in the tests.
+    arithmetic, is the cost. Checked against numerical differentiation in the tests. ``iz``: as :func:`proj`.
     """
-    iz = 1.0 / _safe_z(X)
+    iz = inverse_z(X) if iz is None else iz
     x, y, W = X[..., 0] * iz, X[..., 1] * iz, X[..., 3] * iz  # normalised point, inverse depth over z
     zero = torch.zeros_like(x)
     fx, fy = intr[0], intr[1]
@@ -73,15 +78,15 @@ def projective_transform(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tenso
     X0 = iproj(disps[ii], intr)
     Gij = G[jj] @ lie.inv(G[ii])
     X1 = torch.einsum("eab,ehwb->ehwa", Gij, X0)
-    coords = proj(X1, intr)
+    iz = inverse_z(X1)  # shared by the projection and its Jacobians
+    coords = proj(X1, intr, iz)
     valid = ((X1[..., 2] > MIN_Z) & (X0[..., 2] > MIN_Z)).to(disps.dtype)
     if not jacobian:
         return coords, valid
-    Jj = pose_jacobian(X1, intr)  # (E,h,w,2,6)
+    Jj = pose_jacobian(X1, intr, iz)  # (E,h,w,2,6)
     # G_j G_i^-1 exp(-xi_i) = exp(-Ad(G_ij) xi_i) G_j G_i^-1
     Ji = -torch.einsum("ehwab,ebc->ehwac", Jj, lie.adjoint(Gij))
     # d X1 / d d_i is G_ij's last column (t_ij, 1), through d proj / d X
-    iz = 1.0 / _safe_z(X1)
     t = Gij[:, None, None, :3, 3]
     Jz = torch.stack([intr[0] * iz * (t[..., 0] - X1[..., 0] * iz * t[..., 2]),
                       intr[1] * iz * (t[..., 1] - X1[..., 1] * iz * t[..., 2])], -1)

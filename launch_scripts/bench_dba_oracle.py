@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvi_slam.cli import parse_resolution
+from dvi_slam.resolution import parse_resolution, stride_error
 from frontend.clip_solver import grid_intrinsics
 from frontend.dba import DbaSettings, dba_step
 from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
@@ -48,8 +48,9 @@ def oracle(clips, sigma: float, gen: torch.Generator) -> tuple[list[float], list
 
 def check_clip_size(size: tuple[int, int], ap: argparse.ArgumentParser) -> tuple[int, int]:
     """``size`` (width, height) when both are multiples of the encoder stride, else a usage error."""
-    if size[0] % ENCODER_STRIDE or size[1] % ENCODER_STRIDE:
-        ap.error(f"--resolution must be positive multiples of {ENCODER_STRIDE} (got {size[0]}x{size[1]})")
+    bad = stride_error(size, ENCODER_STRIDE)
+    if bad:
+        ap.error(bad)
     return size
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from dvi_slam.cli import parse_resolution
+from dvi_slam.resolution import parse_resolution
 from frontend.clip_solver import clip_edges
 from frontend.net.config import net_config_from
 from frontend.train.trainer import Trainer, load_config_file, train_config_from

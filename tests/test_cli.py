@@ -107,3 +107,23 @@ def test_learned_run_resolution_doubles_only_networks_trained_below_320_wide():
     assert dvi_run_resolution(64, 48) == (128, 96)
     assert dvi_run_resolution(320, 192) == (320, 192)  # already wide enough: the training size itself
     assert dvi_run_resolution(512, 384) == (512, 384)
+
+
+def test_resolution_parsing_native_and_stride_check():
+    import argparse
+
+    from dvi_slam.processes import common_parser
+    from dvi_slam.resolution import parse_resolution, parse_resolution_or_native, resolution_text, stride_error
+
+    assert parse_resolution("320X192") == (320, 192)
+    assert parse_resolution_or_native("native") is None and parse_resolution_or_native("64x48") == (64, 48)
+    for bad in ("320", "axb", "0x96", "-8x8"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_resolution(bad)
+    assert resolution_text(None) == "native" and resolution_text((376, 240)) == "376x240"
+    assert stride_error((320, 192), 8) is None
+    assert "multiple of 8" in stride_error((324, 192), 8) and "324x192" in stride_error((324, 192), 8)
+    p = common_parser("dvi-frontend")  # the processes' parser: native or WxH, a usage error otherwise
+    assert p.parse_args(["seq", "--resolution", "native"]).resolution is None
+    with pytest.raises(SystemExit):
+        p.parse_args(["seq", "--resolution", "big"])

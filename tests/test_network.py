@@ -366,7 +366,7 @@ def test_bench_dba_oracle_at_another_resolution(tmp_path):
     assert res["128x96"]["rows"][0]["pose_err_final"] != res["96x64"]["rows"][0]["pose_err_final"]
     bad = subprocess.run([sys.executable, str(script), "--resolution", "90x64", "--out", str(tmp_path / "x.json")],
                          capture_output=True, text=True, timeout=300)
-    assert bad.returncode != 0 and "multiples of 8" in bad.stderr
+    assert bad.returncode != 0 and "multiple of 8" in bad.stderr
 
 
 def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
