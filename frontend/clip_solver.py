@@ -44,8 +44,8 @@ def resolve_net_dtype(mode: str, device: torch.device) -> torch.dtype | None:
 def use_fast_layout(model: torch.nn.Module, device: torch.device, dtype: torch.dtype | None) -> torch.nn.Module:
     """``model`` (in place) with its weights in channels-last memory layout where that is faster: on a CPU
     under bf16 autocast, where oneDNN's convolutions otherwise reorder every input and weight (the default
-    model's training step 1.60 -> 1.32 s on 2 cores, ``logs/bench_train_step_layout.json``; float32 is level,
-    so it stays as it is). The same values either way; only the strides change."""
+    model's training step 10-17 % faster on 2 cores in alternating runs, ``logs/bench_train_step_layout.json``;
+    float32 is level, so it stays as it is). The same values either way; only the strides change."""
     if device.type == "cpu" and dtype is not None:
         model.to(memory_format=torch.channels_last)
     return model

@@ -6,7 +6,7 @@ such pass to split convolutions from everything else. With ``--compile`` also ti
 ``torch.compile`` (the first call, which compiles, is reported separately). Writes JSON.
 
 Usage: python launch_scripts/bench_update_operator.py [--config configs/train_cpu.yaml] [--threads 2]
-       [--repeats 5] [--compile] [--out logs/bench_update_operator.json]
+       [--repeats 5] [--compile] [--layout fast|nchw] [--out logs/bench_update_operator.json]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from frontend.clip_solver import clip_edges, net_precision, resolve_net_dtype
+from frontend.clip_solver import clip_edges, net_precision, resolve_net_dtype, use_fast_layout
 from frontend.net.config import net_config_from
 from frontend.net.model import ENCODER_STRIDE
 from frontend.net.update import MOTION_CHANNELS, UpdateOperator
@@ -56,6 +56,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--compile", action="store_true", help="also time torch.compile (inductor)")
+    ap.add_argument("--layout", choices=("fast", "nchw"), default="fast",
+                    help="weights as training lays them out (fast: frontend.clip_solver.use_fast_layout) or NCHW")
     ap.add_argument("--out", default="logs/bench_update_operator.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -69,6 +71,10 @@ def main() -> None:
               "corr": torch.randn(E, ncfg.corr_channels, h, w, requires_grad=True),
               "motion": torch.randn(E, MOTION_CHANNELS, h, w)}
     dtype = resolve_net_dtype(cfg.autocast, torch.device("cpu"))
+    layout = "channels_last" if args.layout == "fast" else "nchw"
+    if args.layout == "fast":
+        use_fast_layout(op, torch.device("cpu"), dtype)  # what training does (channels-last under bf16 on CPU)
+        layout = "channels_last" if op.gru.convz.weight.is_contiguous(memory_format=torch.channels_last) else "nchw"
     def run(m):
         _pass(m, inputs, cfg.iters, dtype)
 
@@ -80,7 +86,7 @@ def main() -> None:
     total = sum(e.self_cpu_time_total for e in events)
     conv = sum(e.self_cpu_time_total for e in events if e.key in CONV_OPS)
     res = {"benchmark": "update_operator", "config": args.config, "threads": args.threads, "edges": E,
-           "grid": [h, w], "iters": cfg.iters, "autocast": str(dtype), "eager_median_s": round(statistics.median(eager), 3),
+           "grid": [h, w], "iters": cfg.iters, "autocast": str(dtype), "layout": layout, "eager_median_s": round(statistics.median(eager), 3),
            "eager_s": [round(t, 3) for t in eager], "convolution_share": round(conv / total, 3) if total else None,
            "date": time.strftime("%Y-%m-%d")}
     if args.compile:
