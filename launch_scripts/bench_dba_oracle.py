@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dvi_slam.resolution import parse_resolution, stride_error
+from dvi_slam.resolution import parse_resolution, resolution_text, stride_error
 from frontend.clip_solver import grid_intrinsics
 from frontend.dba import DbaSettings, dba_step
 from frontend.evaluate_clips import ClipEvalSettings, synthetic_clips
@@ -68,7 +68,8 @@ def main() -> None:
     s = ClipEvalSettings(clips=args.clips)
     if args.resolution is not None:
         s.width, s.height = check_clip_size(args.resolution, ap)
-    default_out = "logs/dba_oracle.json" if args.resolution is None else f"logs/dba_oracle_{s.width}x{s.height}.json"
+    size = resolution_text((s.width, s.height))
+    default_out = "logs/dba_oracle.json" if args.resolution is None else f"logs/dba_oracle_{size}.json"
     out = args.out or default_out
     clips = synthetic_clips(s)
     gen = torch.Generator().manual_seed(NOISE_SEED)
@@ -81,7 +82,7 @@ def main() -> None:
         print(f"sigma {sigma}: {rows[-1]['pose_err_init']:.3f} -> {rows[-1]['pose_err_final']:.3f} m "
               f"({rows[-1]['reduction']:.1f}x)", flush=True)
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    summary = {"clips": args.clips, "resolution": f"{s.width}x{s.height}", "rows": rows}
+    summary = {"clips": args.clips, "resolution": size, "rows": rows}
     Path(out).write_text(json.dumps(summary, indent=2))
 
 

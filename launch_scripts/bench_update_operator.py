@@ -71,10 +71,9 @@ def main() -> None:
               "corr": torch.randn(E, ncfg.corr_channels, h, w, requires_grad=True),
               "motion": torch.randn(E, MOTION_CHANNELS, h, w)}
     dtype = resolve_net_dtype(cfg.autocast, torch.device("cpu"))
-    layout = "channels_last" if args.layout == "fast" else "nchw"
     if args.layout == "fast":
         use_fast_layout(op, torch.device("cpu"), dtype)  # what training does (channels-last under bf16 on CPU)
-        layout = "channels_last" if op.gru.convz.weight.is_contiguous(memory_format=torch.channels_last) else "nchw"
+    layout = "channels_last" if op.gru.convz.weight.is_contiguous(memory_format=torch.channels_last) else "nchw"
     def run(m):
         _pass(m, inputs, cfg.iters, dtype)
 
