@@ -98,7 +98,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     net_d, train_d = load_config_file(args.config)
     train_d = apply_overrides(train_d, args.set)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
-                             init_from=args.init_from, base_seed=args.seed, metric_after=args.metric_after,
+                             init_from=args.init_from, trainable_from=args.trainable_from, base_seed=args.seed, metric_after=args.metric_after,
                              device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr,
                              ema_decay=args.ema_decay)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
@@ -453,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-seconds", type=float, default=None, help="stop (checkpointed) after this long")
     t.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     t.add_argument("--init-from", default=None, help="checkpoint of the previous stage")
+    t.add_argument("--trainable-from", default=None,
+                   help="with --init-from: start this stage's trained modules from another checkpoint (e.g. a "
+                        "stage-2 U-Net trained on another stage-1 network or resolution)")
     t.add_argument("--seed", type=int, default=None, help="first training world seed")
     t.add_argument("--metric-after", type=int, default=None, help="stage 2: step at which L_metric starts")
     t.add_argument("--lr", type=float, default=None, help="peak learning rate (the config's by default)")

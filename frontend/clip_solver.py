@@ -12,7 +12,7 @@ from dataclasses import dataclass, fields, is_dataclass
 import torch
 import torch.nn.functional as F
 
-from .dba import DbaSettings, dba_step
+from .dba import DbaSettings, appearance_maps, dba_step
 from .net.model import ENCODER_STRIDE, DVINet
 from .projective import coords_grid, projective_transform
 
@@ -213,6 +213,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
     net, inp = enc.net0[ii], enc.inp[ii]
     static = in_precision(net_dtype, inp.dtype, model.update.static_terms, inp)  # once per clip
+    maps = None if enc.app is None else appearance_maps(enc.app)  # the DBA's feature maps, once per clip
+    maps64 = None if maps is None or not use_imu else maps.to(torch.float64)
     G, disps = G0, disps0
     target = None
     out = []
@@ -245,13 +247,13 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             for _ in range(dba_steps):
                 Gd, dd, vel, bias = vi_dba_step(Gd, dd, vel, bias, intr.double(), ii, jj, n_fixed, terms,
                                                 target.double(), weight.double(),
-                                                enc.app.double() if scale > 0 else None,
+                                                maps64 if scale > 0 else None,
                                                 fweight.double() if scale > 0 else None, s)
             G, disps = Gd.to(G.dtype), dd.to(disps.dtype)
         else:
             for _ in range(dba_steps):
                 G, disps = dba_step(G, disps, intr, ii, jj, n_fixed, target, weight,
-                                    enc.app if scale > 0 else None, fweight if scale > 0 else None, s)
+                                    maps if scale > 0 else None, fweight if scale > 0 else None, s)
         coords, valid = projective_transform(G, disps, intr, ii, jj)
         out.append(IterationState(G, disps, coords, valid, target, weight, w_f[:, 0], w_u, scale))
     return ClipResult(out, enc.app)

@@ -65,6 +65,30 @@ def sample_features(feat: torch.Tensor, coords_full: torch.Tensor) -> torch.Tens
     return out.permute(0, 2, 3, 1)
 
 
+def sample_frames(maps: torch.Tensor, frame: torch.Tensor, coords_full: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of per-frame maps for each edge: ``sample_features(maps[frame], coords_full)``.
+
+    Args:
+        maps: (N,C,H,W) full-resolution maps of N frames; frame: (E,) frame index of each edge;
+        coords_full: (E,h,w,2) full-resolution pixel coordinates in that frame.
+    Returns:
+        (E,h,w,C), the same values as indexing first. Indexing would copy one full-resolution map per
+        edge (and scatter its gradient back per edge), which dominated the feature-metric step; instead
+        the edges are grouped by frame (padded to the busiest frame) into one sampling batch of N maps.
+    """
+    N = maps.shape[0]
+    E, h, w, _ = coords_full.shape
+    counts = torch.bincount(frame, minlength=N)
+    order = torch.argsort(frame, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.empty_like(frame)
+    slot[order] = torch.arange(E, device=frame.device) - starts[frame[order]]  # rank of an edge in its frame
+    K = max(int(counts.max()), 1)
+    grid = coords_full.new_zeros(N, K, h, w, 2).index_put((frame, slot), coords_full)
+    out = sample_features(maps, grid.reshape(N, K * h, w, 2))  # (N,K*h,w,C)
+    return out.reshape(N, K, h, w, -1)[frame, slot]
+
+
 def image_gradients(feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Central-difference x / y gradients (same shape) of maps (...,C,H,W), one-sided at the border."""
     gx = torch.zeros_like(feat)
@@ -78,6 +102,35 @@ def image_gradients(feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return gx, gy
 
 
+@dataclass
+class AppearanceMaps:
+    """Appearance features and their image gradients, stacked for one sampling pass per edge set.
+
+    ``stacked``: (N,3C,H,W) = [F, dF/dx, dF/dy] (central differences, :func:`image_gradients`). The
+    features are fixed within a clip, so building this once per clip (:func:`appearance_maps`) saves the
+    gradient maps and the concatenation at every iteration.
+    """
+
+    stacked: torch.Tensor
+
+    @property
+    def channels(self) -> int:
+        return self.stacked.shape[1] // 3
+
+    @property
+    def frames(self) -> int:
+        return self.stacked.shape[0]
+
+    def to(self, dtype: torch.dtype) -> "AppearanceMaps":
+        return AppearanceMaps(self.stacked.to(dtype))
+
+
+def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
+    """(N,C,H,W) full-resolution appearance features -> :class:`AppearanceMaps` (differentiable)."""
+    gx, gy = image_gradients(feats)
+    return AppearanceMaps(torch.cat([feats, gx, gy], 1))
+
+
 def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fweight=None,
               settings: DbaSettings | None = None):
     """Stack all residual rows with their Jacobians.
@@ -85,7 +138,8 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
     Args:
         G (N,4,4), disps (N,h,w), intr (4,) grid intrinsics, ii/jj (E,).
         target (E,h,w,2), weight (E,h,w,2): re-projection term (omit both to disable).
-        feats (N,C,H,W), fweight (E,h,w): feature-metric term (omit to disable).
+        feats (N,C,H,W) or their :class:`AppearanceMaps`, fweight (E,h,w): feature-metric term (omit to
+            disable).
     Returns:
         r (E,P,K), W (E,P,K), Ji (E,P,K,6), Jj (E,P,K,6), Jz (E,P,K) with P = h*w grid points and K rows.
     """
@@ -98,16 +152,18 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
         Ws.append(weight * valid[..., None])
         Jis.append(Ji), Jjs.append(Jj), Jzs.append(Jz)
     if feats is not None and fweight is not None and s.fm_scale > 0:
-        C = feats.shape[1]
+        maps = feats if isinstance(feats, AppearanceMaps) else appearance_maps(feats)
+        C = maps.channels
         src = grid_to_full(coords_grid(h, w, coords.dtype, coords.device))
-        fi = sample_features(feats[ii], src.expand(E, h, w, 2))
+        fi = sample_features(maps.stacked, src.expand(maps.frames, h, w, 2))[..., :C][ii]  # one per frame
         cf = grid_to_full(coords)
-        fj = sample_features(feats[jj], cf)
-        gx, gy = image_gradients(feats)
-        grad = torch.stack([sample_features(gx[jj], cf), sample_features(gy[jj], cf)], -1)  # (E,h,w,C,2)
+        at_j = sample_frames(maps.stacked, jj, cf)  # one sampling pass: values, d/dx, d/dy
+        fj = at_j[..., :C]
+        grad = torch.stack([at_j[..., C:2 * C], at_j[..., 2 * C:]], -1)  # (E,h,w,C,2)
         grad = grad * GRID_STRIDE  # d(full coords)/d(grid coords)
-        inside = ((cf[..., 0] >= 0) & (cf[..., 0] <= feats.shape[-1] - 1) & (cf[..., 1] >= 0)
-                  & (cf[..., 1] <= feats.shape[-2] - 1)).to(coords.dtype)
+        H_full, W_full = maps.stacked.shape[-2:]
+        inside = ((cf[..., 0] >= 0) & (cf[..., 0] <= W_full - 1) & (cf[..., 1] >= 0)
+                  & (cf[..., 1] <= H_full - 1)).to(coords.dtype)
         rs.append(fi - fj)
         Ws.append((s.fm_scale * fweight * valid * inside)[..., None].expand(E, h, w, C))
         Jis.append(grad @ Ji), Jjs.append(grad @ Jj)

@@ -146,3 +146,21 @@ def test_gradcheck_small_problem():
         return Gn[1:, :3, :].reshape(-1), dn.reshape(-1)
 
     assert torch.autograd.gradcheck(f, (target, weight), eps=1e-6, atol=1e-5)
+
+
+def test_sample_frames_equals_indexing_values_and_gradients():
+    from frontend.dba import sample_features, sample_frames
+
+    torch.manual_seed(3)
+    maps = torch.randn(4, 3, 20, 28, dtype=torch.float64, requires_grad=True)
+    frame = torch.tensor([2, 0, 2, 3, 2, 0])  # frame 1 has no edge, frame 2 three
+    coords = (torch.rand(6, 2, 5, 2, dtype=torch.float64) * torch.tensor([30.0, 22.0]) - 1).requires_grad_()
+    got = sample_frames(maps, frame, coords)
+    want = sample_features(maps[frame], coords)
+    assert got.shape == (6, 2, 5, 3)
+    assert torch.allclose(got, want, atol=1e-12)
+    probe = torch.randn_like(want)
+    g_got = torch.autograd.grad((got * probe).sum(), (maps, coords))
+    g_want = torch.autograd.grad((want * probe).sum(), (maps, coords))
+    for a, b in zip(g_got, g_want):
+        assert torch.allclose(a, b, atol=1e-10)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -149,6 +151,26 @@ def test_stage3_step_trains_only_imu_confidence(tmp_path):
     assert changed and all(k.startswith("update.w_u") for k in changed), changed
     assert set(tr.phase_seconds) == {"data", "forward", "backward", "optimiser"}
     assert all(v > 0 for v in tr.phase_seconds.values())
+
+
+def test_trainable_from_replaces_only_the_stage_modules(tmp_path):
+    from frontend.train.trainer import save_checkpoint
+
+    torch.manual_seed(0)
+    base, other = DVINet(TINY), DVINet(TINY)
+    save_checkpoint(tmp_path / "s1.pt", base, None, None, 0, TINY, TrainConfig(stage=1))
+    save_checkpoint(tmp_path / "s2.pt", other, None, None, 0, TINY, TrainConfig(stage=2))
+    cfg = TrainConfig(stage=2, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1,
+                      init_from=str(tmp_path / "s1.pt"), trainable_from=str(tmp_path / "s2.pt"))
+    got = Trainer(tmp_path / "run", cfg, TINY).model.state_dict()
+    for k, v in got.items():
+        src = other if k.startswith(("unet", "update.w_f")) else base
+        assert torch.equal(v, src.state_dict()[k]), k
+    assert any(k.startswith("unet") for k in got) and any(k.startswith("update.w_f") for k in got)
+    bigger = DVINet(replace(TINY, unet_base=TINY.unet_base * 2))
+    save_checkpoint(tmp_path / "big.pt", bigger, None, None, 0, TINY, TrainConfig(stage=2))
+    with pytest.raises(ValueError, match="other shapes"):
+        Trainer(tmp_path / "run2", replace(cfg, trainable_from=str(tmp_path / "big.pt")), TINY)
 
 
 def test_eval_clips_reports_errors_for_each_mode():

@@ -14,7 +14,7 @@ import torch
 
 from .. import lie_torch as lie
 from ..clip_solver import IterationState
-from ..dba import grid_to_full, sample_features
+from ..dba import grid_to_full, sample_frames
 from ..projective import coords_grid
 
 ITER_DECAY = 0.9  # later iterations weigh more: gamma^(K-1-k)
@@ -67,8 +67,8 @@ def clip_loss(states: list[IterationState], G_gt, coords_gt, valid_gt, ii, jj, a
         l_repro = ((st.target - st.coords).norm(dim=-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         l_metric = coords_gt.new_zeros(())
         if app is not None and wts.metric > 0:
-            fi = sample_features(app[ii], src)
-            fj = sample_features(app[jj], grid_to_full(st.coords))
+            fi = sample_frames(app, ii, src)
+            fj = sample_frames(app, jj, grid_to_full(st.coords))
             l_metric = ((fi - fj).abs().mean(-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         loss = wts.pose * l_pose + wts.flow * l_flow + wts.repro * l_repro + wts.metric * l_metric
         l_target = coords_gt.new_zeros(())

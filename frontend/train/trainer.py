@@ -68,6 +68,7 @@ class TrainConfig:
     metric_after: int = 0  # stage 2: steps before L_metric switches on
     fm_base: float = 1.0
     init_from: str = ""  # checkpoint of the previous stage
+    trainable_from: str = ""  # optional: this stage's trainable modules start from this checkpoint instead
     device: str = "auto"  # auto | cpu | cuda[:k]
     autocast: str = "off"  # off | bf16 | auto: the network's layers in bfloat16 (frontend.clip_solver.NET_DTYPES)
     state_noise: float = 0.0  # stages 1-2: probability of a state kick per iteration (see .state_noise)
@@ -123,6 +124,26 @@ def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
         if on:
             params.append(p)
     return params
+
+
+def overwrite_trainable(model: DVINet, stage: int, path: str | Path) -> list[str]:
+    """Replace the tensors of ``stage``'s trainable modules with those of checkpoint ``path``.
+
+    For a warm start across runs: e.g. a stage-2 U-Net trained on another stage-1 network, or at another
+    resolution (the network is fully convolutional). The frozen modules keep ``init_from``'s values.
+    Returns the names replaced; raises if the checkpoint lacks one or holds it with another shape.
+    """
+    src = upgrade_state_dict(checkpoint_weights(torch.load(path, map_location="cpu", weights_only=False)))
+    prefixes = STAGE_TRAINABLE[stage]
+    own = model.state_dict()
+    names = [k for k in own if k.startswith(prefixes)]
+    missing = [k for k in names if k not in src]
+    wrong = [k for k in names if k in src and src[k].shape != own[k].shape]
+    if missing or wrong:
+        raise ValueError(f"{path}: cannot start stage {stage}'s modules from it (missing {missing[:3]}, "
+                         f"other shapes {wrong[:3]})")
+    model.load_state_dict({**own, **{k: src[k] for k in names}})
+    return names
 
 
 def save_checkpoint(path: Path, model, opt, sched, step: int, net_cfg: NetConfig, train_cfg: TrainConfig,
@@ -204,6 +225,8 @@ class Trainer:
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
             self.model.load_state_dict(upgrade_state_dict(checkpoint_weights(prev)))
+            if train_cfg.trainable_from:
+                overwrite_trainable(self.model, train_cfg.stage, train_cfg.trainable_from)
         self.model.to(self.device)
         use_fast_layout(self.model, self.device, self.net_dtype)  # before the optimiser takes the parameters
         params = set_trainable(self.model, train_cfg.stage)
