@@ -3,7 +3,7 @@
 Also the median of each phase (clip generation, forward, backward, optimiser).
 
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
-       [--threads 2] [--stage 1] [--autocast off|bf16] [--resolution WxH] [--out logs/bench_train_step.json]
+       [--threads 2] [--stage 1] [--init-from CKPT] [--autocast off|bf16] [--resolution WxH] [--out logs/bench_train_step.json]
 The first two steps (allocation warm-up) are excluded from the median.
 """
 
@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=os.cpu_count())
     ap.add_argument("--stage", type=int, default=1)
+    ap.add_argument("--init-from", default=None, help="checkpoint to start from (stages 2-3 need one)")
     ap.add_argument("--autocast", default=None, help="override the config's autocast (off | bf16)")
     ap.add_argument("--resolution", type=parse_resolution, default=None,
                     help="WxH clips instead of the config's size, e.g. 320x192")
@@ -43,7 +44,8 @@ def main() -> None:
     if args.resolution:
         train_d = {**train_d, "width": args.resolution[0], "height": args.resolution[1]}
     cfg = train_config_from(train_d, stage=args.stage, steps=args.steps + WARMUP_STEPS, base_seed=123456,
-                             autocast=args.autocast, validate_every=0)  # the step alone, no validation clips
+                             autocast=args.autocast, validate_every=0,
+                             init_from=args.init_from)  # the step alone, no validation clips
     times, phases = [], []
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(tmp, cfg, net_config_from(net_d))
@@ -58,7 +60,7 @@ def main() -> None:
     for k in ("data", "forward", "backward", "optimiser"):
         vals = [p[k] for p in phases[WARMUP_STEPS:] if k in p]  # a skipped (non-finite) step has no backward
         phase_median[k] = round(statistics.median(vals), 3) if vals else None
-    res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "threads": args.threads,
+    res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "init_from": args.init_from, "threads": args.threads,
            "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
            "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
