@@ -98,7 +98,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     net_d, train_d = load_config_file(args.config)
     train_d = apply_overrides(train_d, args.set)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
-                             init_from=args.init_from, trainable_from=args.trainable_from, base_seed=args.seed, metric_after=args.metric_after,
+                             init_from=args.init_from, trainable_from=args.trainable_from, base_seed=args.seed,
+                             metric_after=args.metric_after,
                              device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr,
                              ema_decay=args.ema_decay)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))

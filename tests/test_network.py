@@ -167,6 +167,8 @@ def test_trainable_from_replaces_only_the_stage_modules(tmp_path):
         src = other if k.startswith(("unet", "update.w_f")) else base
         assert torch.equal(v, src.state_dict()[k]), k
     assert any(k.startswith("unet") for k in got) and any(k.startswith("update.w_f") for k in got)
+    with pytest.raises(ValueError, match="replaces part of the --init-from"):
+        Trainer(tmp_path / "run1", replace(cfg, stage=1, init_from=""), TINY)
     bigger = DVINet(replace(TINY, unet_base=TINY.unet_base * 2))
     save_checkpoint(tmp_path / "big.pt", bigger, None, None, 0, TINY, TrainConfig(stage=2))
     with pytest.raises(ValueError, match="other shapes"):

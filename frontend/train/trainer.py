@@ -212,6 +212,8 @@ class Trainer:
                 train_cfg.losses = LossWeights(**saved["losses"])
         elif train_cfg.stage > 1 and not train_cfg.init_from:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
+        if train_cfg.trainable_from and not train_cfg.init_from:
+            raise ValueError("--trainable-from replaces part of the --init-from network: give --init-from too")
         self.net_cfg = net_cfg
         self.device = resolve_device(train_cfg.device)
         self.net_dtype = resolve_net_dtype(train_cfg.autocast, self.device)
