@@ -213,8 +213,9 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     coords0 = coords_grid(h, w, images.dtype, images.device).expand(E, h, w, 2)
     net, inp = enc.net0[ii], enc.inp[ii]
     static = in_precision(net_dtype, inp.dtype, model.update.static_terms, inp)  # once per clip
-    maps = None if enc.app is None else appearance_maps(enc.app)  # the DBA's feature maps, once per clip
-    maps64 = None if maps is None or not use_imu else maps.to(torch.float64)
+    maps = None  # the DBA's feature maps, once per clip (float64 for the visual-inertial solve)
+    if enc.app is not None:
+        maps = appearance_maps(enc.app.double() if use_imu else enc.app)
     G, disps = G0, disps0
     target = None
     out = []
@@ -247,7 +248,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             for _ in range(dba_steps):
                 Gd, dd, vel, bias = vi_dba_step(Gd, dd, vel, bias, intr.double(), ii, jj, n_fixed, terms,
                                                 target.double(), weight.double(),
-                                                maps64 if scale > 0 else None,
+                                                maps if scale > 0 else None,
                                                 fweight.double() if scale > 0 else None, s)
             G, disps = Gd.to(G.dtype), dd.to(disps.dtype)
         else:

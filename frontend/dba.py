@@ -89,6 +89,13 @@ def sample_frames(maps: torch.Tensor, frame: torch.Tensor, coords_full: torch.Te
     return out.reshape(N, K, h, w, -1)[frame, slot]
 
 
+def sample_at_grid(maps: torch.Tensor, frame: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Samples of per-frame maps (N,C,H,W) at the 1/8-grid points of an (h,w) grid, for each edge's frame
+    ``frame`` (E,): (E,h,w,C). Sampled once per frame, then indexed (the source side of every residual)."""
+    src = grid_to_full(coords_grid(h, w, maps.dtype, maps.device))
+    return sample_features(maps, src.expand(maps.shape[0], h, w, 2))[frame]
+
+
 def image_gradients(feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Central-difference x / y gradients (same shape) of maps (...,C,H,W), one-sided at the border."""
     gx = torch.zeros_like(feat)
@@ -117,12 +124,6 @@ class AppearanceMaps:
     def channels(self) -> int:
         return self.stacked.shape[1] // 3
 
-    @property
-    def frames(self) -> int:
-        return self.stacked.shape[0]
-
-    def to(self, dtype: torch.dtype) -> "AppearanceMaps":
-        return AppearanceMaps(self.stacked.to(dtype))
 
 
 def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
@@ -154,8 +155,7 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
     if feats is not None and fweight is not None and s.fm_scale > 0:
         maps = feats if isinstance(feats, AppearanceMaps) else appearance_maps(feats)
         C = maps.channels
-        src = grid_to_full(coords_grid(h, w, coords.dtype, coords.device))
-        fi = sample_features(maps.stacked, src.expand(maps.frames, h, w, 2))[..., :C][ii]  # one per frame
+        fi = sample_at_grid(maps.stacked, ii, h, w)[..., :C]
         cf = grid_to_full(coords)
         at_j = sample_frames(maps.stacked, jj, cf)  # one sampling pass: values, d/dx, d/dy
         fj = at_j[..., :C]

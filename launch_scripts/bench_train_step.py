@@ -3,7 +3,8 @@
 Also the median of each phase (clip generation, forward, backward, optimiser).
 
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
-       [--threads 2] [--stage 1] [--init-from CKPT] [--autocast off|bf16] [--resolution WxH] [--out logs/bench_train_step.json]
+       [--threads 2] [--stage 1] [--init-from CKPT] [--autocast off|bf16] [--resolution WxH]
+       [--out logs/bench_train_step.json]
 The first two steps (allocation warm-up) are excluded from the median.
 """
 
@@ -60,7 +61,8 @@ def main() -> None:
     for k in ("data", "forward", "backward", "optimiser"):
         vals = [p[k] for p in phases[WARMUP_STEPS:] if k in p]  # a skipped (non-finite) step has no backward
         phase_median[k] = round(statistics.median(vals), 3) if vals else None
-    res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "init_from": args.init_from, "threads": args.threads,
+    res = {"benchmark": "train_step", "config": args.config, "stage": args.stage, "init_from": args.init_from,
+           "threads": args.threads,
            "width": cfg.width, "height": cfg.height, "frames": cfg.frames, "iters": cfg.iters,
            "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),

@@ -14,8 +14,7 @@ import torch
 
 from .. import lie_torch as lie
 from ..clip_solver import IterationState
-from ..dba import grid_to_full, sample_frames
-from ..projective import coords_grid
+from ..dba import grid_to_full, sample_at_grid, sample_frames
 
 ITER_DECAY = 0.9  # later iterations weigh more: gamma^(K-1-k)
 
@@ -57,8 +56,9 @@ def clip_loss(states: list[IterationState], G_gt, coords_gt, valid_gt, ii, jj, a
     K = len(states)
     total = coords_gt.new_zeros(())
     metrics = {}
-    E, h, w = coords_gt.shape[:3]
-    src = grid_to_full(coords_grid(h, w, coords_gt.dtype, coords_gt.device)).expand(E, h, w, 2)
+    h, w = coords_gt.shape[1:3]
+    use_metric = app is not None and wts.metric > 0
+    fi = sample_at_grid(app, ii, h, w) if use_metric else None  # the source side is the same every iteration
     for k, st in enumerate(states):
         g = ITER_DECAY ** (K - 1 - k)
         te, re = relative_pose_error(st.G, G_gt, ii, jj)
@@ -66,8 +66,7 @@ def clip_loss(states: list[IterationState], G_gt, coords_gt, valid_gt, ii, jj, a
         l_flow = flow_epe(st.coords, coords_gt, valid_gt * st.valid)
         l_repro = ((st.target - st.coords).norm(dim=-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         l_metric = coords_gt.new_zeros(())
-        if app is not None and wts.metric > 0:
-            fi = sample_frames(app, ii, src)
+        if use_metric:
             fj = sample_frames(app, jj, grid_to_full(st.coords))
             l_metric = ((fi - fj).abs().mean(-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         loss = wts.pose * l_pose + wts.flow * l_flow + wts.repro * l_repro + wts.metric * l_metric
