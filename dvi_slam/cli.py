@@ -182,12 +182,16 @@ def cmd_confidence(args: argparse.Namespace) -> int:
     import torch
 
     from frontend.clip_solver import run_clip
-    from frontend.confidence_plots import confidence_summary, write_confidence_report
+    from frontend.confidence_plots import confidence_summary, mean_confidence_summary, write_confidence_report
     from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, settings_for_checkpoint, synthetic_clips
     from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
 
-    values = dict(clips=1, iters=args.iters, fm_mode="learned")
+    from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
+
+    if args.clips < 1:
+        raise SystemExit("--clips must be at least 1")
+    values = dict(clips=args.clips, iters=args.iters, fm_mode="learned")
     if args.weights:
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
         s = settings_for_checkpoint(ck, **values)
@@ -195,12 +199,19 @@ def cmd_confidence(args: argparse.Namespace) -> int:
         torch.manual_seed(0)
         model = DVINet().eval()
         s = ClipEvalSettings(**values)
-    clip = (synthetic_clips(s) if args.dataset == "synthetic" else dataset_clips(args.dataset, s))[0]
+    seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
+    clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
+    summaries = []
     with torch.no_grad():
-        res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, s.n_fixed, s.iters,
-                       fm_mode="learned")
-    out = write_confidence_report(res, clip.images[0, 0].numpy(), args.out)
-    print(json.dumps({"out": str(out), **confidence_summary(res)}))
+        for k, clip in enumerate(clips):
+            res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, s.n_fixed,
+                           s.iters, fm_mode="learned")
+            if k == 0:  # the maps are of the first clip; the curve is the mean over all of them
+                first = res, clip.images[0, 0].numpy()
+            summaries.append(confidence_summary(res))
+    summary = mean_confidence_summary(summaries)
+    out = write_confidence_report(first[0], first[1], args.out, summary=summary)
+    print(json.dumps({"out": str(out), "clips": len(summaries), **summary}))
     return 0
 
 
@@ -440,6 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("dataset", help="dataset folder, or 'synthetic'")
     v.add_argument("--weights", default=None)
     v.add_argument("--iters", type=int, default=15)
+    v.add_argument("--clips", type=int, default=1, help="clips to average the curve over (maps: the first)")
+    v.add_argument("--split", choices=["held-out", "validation"], default="held-out",
+                   help="synthetic seeds: held-out (reported) or validation (for choosing checkpoints)")
     v.add_argument("--out", required=True, help="folder for maps.png, curve.png, summary.json")
     v.add_argument("--raw-weights", action="store_true",
                    help="run the checkpoint's raw weights, not its weight average (when it has one)")

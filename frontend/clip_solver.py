@@ -178,7 +178,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
              settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
              vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None,
-             perturb=None) -> "ClipResult":
+             perturb=None, solver_grad: bool = False) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -192,6 +192,10 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         perturb: training only: ``perturb(it, G, disps) -> (G, disps)`` applied to the state at the start of
             each iteration (:class:`frontend.train.state_noise.StateKicks`; it returns its inputs themselves
             when it does not kick); None leaves the state alone.
+        solver_grad: training only: let gradients run back through the solver's state from one iteration
+            to the previous ones (the network's inputs stay detached, as DROID). Without it, a weight
+            predicted at iteration k is trained only by the losses of iteration k, not by what its step does
+            to the iterations after it.
     """
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
@@ -220,7 +224,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     target = None
     out = []
     for it in range(iters):
-        G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
+        if not solver_grad:
+            G, disps = G.detach(), disps.detach()  # truncated backprop through iterations, as DROID
         if perturb is not None:
             Gk, dk = perturb(it, G, disps)
             if target is not None and (Gk is not G or dk is not disps):
@@ -230,7 +235,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
                 after, _ = projective_transform(Gk, dk, intr, ii, jj)
                 target = target + (after - before)
             G, disps = Gk, dk
-        coords1, _ = projective_transform(G, disps, intr, ii, jj)
+        coords1, _ = projective_transform(G.detach(), disps.detach(), intr, ii, jj)
         corr = corr_fn(coords1)
         motion = motion_input(coords0, coords1, None if target is None else target.detach())
         net, delta, w_r, w_f, w_u = in_precision(net_dtype, images.dtype, model.update, net, inp, corr, motion,
@@ -244,7 +249,9 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             w_pair = w_u[pair_edge] if imu_mode == "learned" else w_u.new_ones(len(pair_edge))
             terms = replace(imu, weight=w_pair.double())
             Gd, dd = G.double(), disps.double()
-            vel, bias = vel.detach().double(), bias.detach().double()
+            if not solver_grad:
+                vel, bias = vel.detach(), bias.detach()
+            vel, bias = vel.double(), bias.double()
             for _ in range(dba_steps):
                 Gd, dd, vel, bias = vi_dba_step(Gd, dd, vel, bias, intr.double(), ii, jj, n_fixed, terms,
                                                 target.double(), weight.double(),

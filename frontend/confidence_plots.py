@@ -23,8 +23,21 @@ def confidence_summary(res: ClipResult) -> dict:
     return {"iteration": list(range(1, len(wr) + 1)), "mean_w_r": wr, "mean_w_f": wf}
 
 
-def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | Path, edge: int = 0) -> Path:
-    """Write ``maps.png`` (edge ``edge``: w^r and w^f per iteration), ``curve.png`` and ``summary.json``."""
+def mean_confidence_summary(summaries: list[dict]) -> dict:
+    """The per-iteration mean of several clips' :func:`confidence_summary` (all with the same iterations)."""
+    if not summaries:
+        raise ValueError("no confidence summaries to average")
+    iters = summaries[0]["iteration"]
+    if any(x["iteration"] != iters for x in summaries):
+        raise ValueError("confidence summaries with different iteration counts")
+    return {"iteration": iters,
+            **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in ("mean_w_r", "mean_w_f")}}
+
+
+def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | Path, edge: int = 0,
+                            summary: dict | None = None) -> Path:
+    """Write ``maps.png`` (edge ``edge``: w^r and w^f per iteration), ``curve.png`` and ``summary.json``.
+    ``summary`` (e.g. a mean over clips) replaces the curve of ``res`` alone."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     K = len(res.states)
@@ -43,7 +56,7 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
     fig.tight_layout()
     fig.savefig(out / "maps.png", dpi=80)
 
-    summ = confidence_summary(res)
+    summ = summary if summary is not None else confidence_summary(res)
     fig = Figure(figsize=(5, 3.2))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)

@@ -309,15 +309,30 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     torch.manual_seed(0)
     Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "confidence", "synthetic", "--weights",
-                        str(tmp_path / "run" / "last.pt"), "--iters", "3", "--out", str(tmp_path / "conf")],
-                       capture_output=True, text=True, timeout=300)
+                        str(tmp_path / "run" / "last.pt"), "--iters", "3", "--clips", "2", "--out",
+                        str(tmp_path / "conf")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["clips"] == 2
     summ = json.loads((tmp_path / "conf" / "summary.json").read_text())
     assert summ["iteration"] == [1, 2, 3]
     assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
     for name in ("maps.png", "curve.png"):
         with Image.open(tmp_path / "conf" / name) as im:
             assert im.size[0] > 100
+
+
+def test_mean_confidence_summary_averages_per_iteration():
+    from frontend.confidence_plots import mean_confidence_summary
+
+    a = {"iteration": [1, 2], "mean_w_r": [0.2, 0.4], "mean_w_f": [0.6, 0.0]}
+    b = {"iteration": [1, 2], "mean_w_r": [0.4, 0.0], "mean_w_f": [0.2, 0.2]}
+    m = mean_confidence_summary([a, b])
+    assert m["iteration"] == [1, 2]
+    assert np.allclose(m["mean_w_r"], [0.3, 0.2]) and np.allclose(m["mean_w_f"], [0.4, 0.1])
+    with pytest.raises(ValueError, match="iteration counts"):
+        mean_confidence_summary([a, {**b, "iteration": [1, 2, 3]}])
+    with pytest.raises(ValueError, match="no confidence"):
+        mean_confidence_summary([])
 
 
 def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
@@ -413,3 +428,26 @@ def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
         assert all(np.isfinite(v) for k, v in row.items() if k != "weight_unseen")  # NaN if every point is seen
         assert row["pose_err_init"] > 0 and row["target_epe_at_truth_grid_px"] >= 0
         assert row["pose_err_fixed_point_from_truth"] >= 0 and 0 < row["weight_seen"] < 1
+
+
+def test_solver_grad_trains_an_early_weight_by_the_later_iterations():
+    """The last iteration's pose depends on the first iteration's w^f through the solver's state: with
+    ``solver_grad`` that dependence has a gradient, without it (DROID's truncation) it has none. The
+    forward values are the same either way."""
+    torch.manual_seed(0)
+    m = DVINet(TINY)
+    clip = synthetic_clip(5, 96, 64, n_frames=3, edge_radius=1)
+    args = (m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 3)
+    grads, finals = [], []
+    for solver_grad in (False, True):
+        head_out = []  # the w^f head's logits, one per iteration
+        hook = m.update.w_f.register_forward_hook(lambda mod, inp, out: head_out.append(out))
+        res = run_clip(*args, fm_mode="learned", solver_grad=solver_grad)
+        hook.remove()
+        head_out[0].retain_grad()
+        res.states[-1].G[2, :3, 3].sum().backward()
+        grads.append(head_out[0].grad)
+        finals.append(res.states[-1].G.detach())
+    assert grads[0] is None or float(grads[0].abs().max()) == 0.0
+    assert grads[1] is not None and float(grads[1].abs().max()) > 0.0
+    assert torch.allclose(finals[0], finals[1], atol=1e-6)

@@ -67,6 +67,7 @@ class TrainConfig:
     threads: int = 0  # 0: torch default
     metric_after: int = 0  # stage 2: steps before L_metric switches on
     fm_base: float = 1.0
+    solver_grad: bool = False  # gradients through the solver state across iterations (run_clip's solver_grad)
     init_from: str = ""  # checkpoint of the previous stage
     trainable_from: str = ""  # optional: this stage's trainable modules start from this checkpoint instead
     device: str = "auto"  # auto | cpu | cuda[:k]
@@ -324,7 +325,7 @@ class Trainer:
         res = run_clip(model, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, self.n_fixed(),
                        c.iters, fm_mode=self.fm_mode(), fm_base=c.fm_base, imu=clip.imu,
                        imu_mode=self.imu_mode(), vel0=clip.vel0,
-                       net_dtype=self.net_dtype, perturb=kicks)
+                       net_dtype=self.net_dtype, perturb=kicks, solver_grad=c.solver_grad)
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
