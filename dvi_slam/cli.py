@@ -209,9 +209,12 @@ def cmd_confidence(args: argparse.Namespace) -> int:
             if k == 0:  # the maps are of the first clip; the curve is the mean over all of them
                 first = res, clip.images[0, 0].numpy()
             summaries.append(confidence_summary(res))
-    summary = mean_confidence_summary(summaries)
+    source = {"dataset": args.dataset, "weights": args.weights, "clips": len(summaries)}
+    if args.dataset == "synthetic":
+        source.update(split=args.split, first_seed=seed0)
+    summary = {**source, **mean_confidence_summary(summaries)}
     out = write_confidence_report(first[0], first[1], args.out, summary=summary)
-    print(json.dumps({"out": str(out), "clips": len(summaries), **summary}))
+    print(json.dumps({"out": str(out), **summary}))
     return 0
 
 

@@ -195,11 +195,14 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         solver_grad: training only: let gradients run back through the solver's state from one iteration
             to the previous ones (the network's inputs stay detached, as DROID). Without it, a weight
             predicted at iteration k is trained only by the losses of iteration k, not by what its step does
-            to the iterations after it.
+            to the iterations after it. Visual clips only: the IMU term is linearised on the detached state
+            (:func:`frontend.dba._imu_linearisation`), so its step would pass wrong gradients back.
     """
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
     use_imu = imu is not None and imu_mode != "off"
+    if solver_grad and use_imu:
+        raise ValueError("solver_grad is for visual clips: the IMU step is not differentiable in its state")
     if use_imu:
         from dataclasses import replace
 

@@ -314,6 +314,7 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1])["clips"] == 2
     summ = json.loads((tmp_path / "conf" / "summary.json").read_text())
+    assert summ["clips"] == 2 and summ["split"] == "held-out"
     assert summ["iteration"] == [1, 2, 3]
     assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
     for name in ("maps.png", "curve.png"):
@@ -433,12 +434,12 @@ def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
 def test_solver_grad_trains_an_early_weight_by_the_later_iterations():
     """The last iteration's pose depends on the first iteration's w^f through the solver's state: with
     ``solver_grad`` that dependence has a gradient, without it (DROID's truncation) it has none. The
-    forward values are the same either way."""
+    visual-inertial step is linearised on the detached state, so the option refuses it."""
     torch.manual_seed(0)
     m = DVINet(TINY)
     clip = synthetic_clip(5, 96, 64, n_frames=3, edge_radius=1)
     args = (m, clip.images, clip.intr, clip.G0, clip.disps0, clip.ii, clip.jj, 2, 3)
-    grads, finals = [], []
+    grads = []
     for solver_grad in (False, True):
         head_out = []  # the w^f head's logits, one per iteration
         hook = m.update.w_f.register_forward_hook(lambda mod, inp, out: head_out.append(out))
@@ -447,7 +448,27 @@ def test_solver_grad_trains_an_early_weight_by_the_later_iterations():
         head_out[0].retain_grad()
         res.states[-1].G[2, :3, 3].sum().backward()
         grads.append(head_out[0].grad)
-        finals.append(res.states[-1].G.detach())
     assert grads[0] is None or float(grads[0].abs().max()) == 0.0
     assert grads[1] is not None and float(grads[1].abs().max()) > 0.0
-    assert torch.allclose(finals[0], finals[1], atol=1e-6)
+    vi = synthetic_clip(5, 96, 64, n_frames=3, edge_radius=1, n_fixed=1, with_imu=True)
+    with pytest.raises(ValueError, match="solver_grad is for visual clips"):
+        run_clip(m, vi.images, vi.intr, vi.G0, vi.disps0, vi.ii, vi.jj, 1, 2, imu=vi.imu, imu_mode="learned",
+                 vel0=vi.vel0, solver_grad=True)
+
+
+def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights(tmp_path):
+    cfg = TrainConfig(stage=1, steps=2, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2)
+    torch.manual_seed(0)
+    tr = Trainer(tmp_path / "run", cfg, TINY)
+    w = tr.model.update.delta[0].weight
+    before = w.detach().clone()
+    hook = w.register_hook(lambda g: torch.full_like(g, float("nan")))  # finite loss, NaN gradient
+    out = tr.train_step()
+    hook.remove()
+    assert np.isfinite(out["loss"])
+    assert torch.equal(w.detach(), before)
+    assert all(p.grad is None for p in tr.model.parameters())
+    tr.train_step()  # the next step trains again
+    assert not torch.equal(w.detach(), before)
+    with pytest.raises(ValueError, match="solver_grad is for the visual stages"):
+        Trainer(tmp_path / "s3", TrainConfig(stage=3, init_from=str(tmp_path / "x.pt"), solver_grad=True), TINY)

@@ -213,6 +213,9 @@ class Trainer:
                 train_cfg.losses = LossWeights(**saved["losses"])
         elif train_cfg.stage > 1 and not train_cfg.init_from:
             raise ValueError(f"stage {train_cfg.stage} trains on top of the previous stage: give --init-from")
+        if train_cfg.solver_grad and train_cfg.stage == 3:
+            raise ValueError("solver_grad is for the visual stages: stage 3's IMU step is not differentiable "
+                             "in its state")
         if train_cfg.trainable_from and not train_cfg.init_from:
             raise ValueError("--trainable-from replaces part of the --init-from network: give --init-from too")
         self.net_cfg = net_cfg
@@ -363,7 +366,11 @@ class Trainer:
             return {"loss": float("nan"), **metrics}
         loss.backward()
         t_opt = self._clock()
-        torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
+        norm = torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], c.clip_grad)
+        if not torch.isfinite(norm):  # a finite loss can still back-propagate a NaN (e.g. an ill-posed solve)
+            log.warning("step %d: non-finite gradient, skipped", self.step)
+            self.opt.zero_grad(set_to_none=True)
+            return {"loss": float(loss.detach()), **metrics}
         self.opt.step()
         self.sched.step()
         if self.ema is not None:
