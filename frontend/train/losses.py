@@ -26,6 +26,7 @@ class LossWeights:
     repro: float = 0.01
     metric: float = 0.01
     target_flow: float = 0.0  # auxiliary, not in the paper (see the module notes)
+    feature_gn: float = 0.0  # stage 2, auxiliary, not in the paper: see frontend.train.feature_loss
 
 
 def relative_pose_error(G: torch.Tensor, G_gt: torch.Tensor, ii, jj) -> tuple[torch.Tensor, torch.Tensor]:

@@ -22,14 +22,16 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..clip_solver import resolve_net_dtype, run_clip, use_fast_layout
+from ..clip_solver import in_precision, resolve_net_dtype, run_clip, use_fast_layout
 from ..device import resolve_device
 from ..evaluate_clips import ClipEvalSettings
 from ..net.config import NetConfig, load_yaml, net_config_from
+from ..net.layers import normalise_images
 from ..net.model import DVINet
 from ..net.update import upgrade_state_dict
 from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
+from .feature_loss import feature_gn_loss
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 from .state_noise import StateKicks
@@ -68,6 +70,8 @@ class TrainConfig:
     metric_after: int = 0  # stage 2: steps before L_metric switches on
     fm_base: float = 1.0
     solver_grad: bool = False  # gradients through the solver state across iterations (run_clip's solver_grad)
+    appearance_only: bool = False  # stage 2: train the U-Net on the feature Gauss-Newton loss alone (no solver)
+    reinit: str = ""  # comma-separated module prefixes (e.g. ``unet``) given fresh weights after --init-from
     init_from: str = ""  # checkpoint of the previous stage
     trainable_from: str = ""  # optional: this stage's trainable modules start from this checkpoint instead
     device: str = "auto"  # auto | cpu | cuda[:k]
@@ -83,6 +87,7 @@ class TrainConfig:
 
 WARMUP_FRACTION = 0.01
 KICK_SEED_OFFSET = 1 << 40  # state-kick generator seed = clip seed + this (clip seeds stay far below)
+FEATURE_GN_SEED_OFFSET = 1 << 41  # the feature loss's shifts: their own stream, like the kicks
 
 
 def lr_factor(step: int, total: int) -> float:
@@ -147,6 +152,20 @@ def overwrite_trainable(model: DVINet, stage: int, path: str | Path) -> list[str
     return names
 
 
+def reinitialise(model: torch.nn.Module, prefixes: list[str]) -> list[str]:
+    """Fresh (default-initialised) weights for the submodules named by ``prefixes`` (e.g. ``unet``), in place;
+    returns the names reset. For a module whose trained weights went bad (the collapsed U-Net)."""
+    done = []
+    for name, module in model.named_modules():
+        hit = any(name == p or name.startswith(p + ".") for p in prefixes)
+        if hit and hasattr(module, "reset_parameters"):
+            module.reset_parameters()
+            done.append(name)
+    if not done:
+        raise ValueError(f"reinit: no module with parameters under {prefixes}")
+    return done
+
+
 def save_checkpoint(path: Path, model, opt, sched, step: int, net_cfg: NetConfig, train_cfg: TrainConfig,
                     extra: dict | None = None) -> None:
     """Atomically write a resumable checkpoint (``extra``: more entries, e.g. the weight average)."""
@@ -186,7 +205,7 @@ class Trainer:
     """Runs one stage. Writes ``out/last.pt``, ``out/log.csv`` and ``out/loss.png``."""
 
     LOG_FIELDS = ("step", "loss", "pose", "flow_epe", "repro", "metric", "trans_err", "rot_err", "target_epe",
-                  "start_epe", "seconds")
+                  "start_epe", "seconds", "feature_gn", "feature_start_px", "feature_landing_px")
 
     def __init__(self, out: str | Path, train_cfg: TrainConfig, net_cfg: NetConfig):
         self.out = Path(out)
@@ -216,6 +235,8 @@ class Trainer:
         if train_cfg.solver_grad and train_cfg.stage == 3:
             raise ValueError("solver_grad is for the visual stages: stage 3's IMU step is not differentiable "
                              "in its state")
+        if train_cfg.appearance_only and train_cfg.stage != 2:
+            raise ValueError("appearance_only trains stage 2's U-Net: use it with --stage 2")
         if train_cfg.trainable_from and not train_cfg.init_from:
             raise ValueError("--trainable-from replaces part of the --init-from network: give --init-from too")
         self.net_cfg = net_cfg
@@ -233,6 +254,8 @@ class Trainer:
             self.model.load_state_dict(upgrade_state_dict(checkpoint_weights(prev)))
             if train_cfg.trainable_from:
                 overwrite_trainable(self.model, train_cfg.stage, train_cfg.trainable_from)
+            if train_cfg.reinit:
+                reinitialise(self.model, [p.strip() for p in train_cfg.reinit.split(",") if p.strip()])
         self.model.to(self.device)
         use_fast_layout(self.model, self.device, self.net_dtype)  # before the optimiser takes the parameters
         params = set_trainable(self.model, train_cfg.stage)
@@ -320,6 +343,12 @@ class Trainer:
             gen = torch.Generator().manual_seed(self.clip_seed())  # the perturbation is part of the data
             return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters,
                                                                            net_dtype=self.net_dtype))
+        gn_gen = torch.Generator().manual_seed(self.clip_seed() + FEATURE_GN_SEED_OFFSET)
+        if c.appearance_only:
+            app = in_precision(self.net_dtype, clip.images.dtype, model.unet, normalise_images(clip.images))
+            gn = feature_gn_loss(app, clip.ii, clip.jj, clip.coords_gt, clip.valid_gt, gn_gen)
+            return gn.loss, {"feature_gn": float(gn.loss.detach()), "feature_start_px": gn.start_px,
+                             "feature_landing_px": gn.landing_px}
         kicks = None
         if c.state_noise > 0 and c.stage in (1, 2):
             # its own stream (offset seed), so the kicks do not change the clip's other random draws
@@ -332,7 +361,14 @@ class Trainer:
         weights = LossWeights(**asdict(c.losses))
         if c.stage != 2 or self.step < c.metric_after:
             weights.metric = 0.0
-        return clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app, weights)
+        loss, metrics = clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app,
+                                  weights)
+        if c.stage == 2 and weights.feature_gn > 0 and res.app is not None:
+            gn = feature_gn_loss(res.app, clip.ii, clip.jj, clip.coords_gt, clip.valid_gt, gn_gen)
+            loss = loss + weights.feature_gn * gn.loss
+            metrics.update(feature_gn=float(gn.loss.detach()), feature_start_px=gn.start_px,
+                           feature_landing_px=gn.landing_px)
+        return loss, metrics
 
     def _clock(self) -> float:
         """Wall time (s) once queued device work has finished (CUDA runs asynchronously)."""
@@ -438,7 +474,7 @@ class Trainer:
                 fh.flush()
                 bar.update(1)
                 bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m.get('trans_err', float('nan')):.3f}",
-                                epe=f"{m['target_epe']:.3f}")
+                                epe=f"{m.get('target_epe', m.get('feature_landing_px', float('nan'))):.3f}")
                 due = self._validation_due()
                 if self.step % c.checkpoint_every == 0 or self.step == end or due:
                     self._save()
