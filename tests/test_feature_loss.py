@@ -99,3 +99,26 @@ def test_stage2_adds_the_feature_loss_when_weighted(tmp_path):
     assert np.isfinite(m["loss"]) and m["feature_start_px"] > 0 and np.isfinite(m["feature_gn"])
     m0 = Trainer(tmp_path / "s2b", replace(cfg, losses=LossWeights()), TINY).train_step()
     assert "feature_gn" not in m0
+
+
+def test_bench_fm_optimum_writes_both_feature_sources_per_clip(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=2, edge_radius=1)
+    torch.manual_seed(0)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    script = Path(__file__).resolve().parents[1] / "launch_scripts" / "bench_fm_optimum.py"
+    out = tmp_path / "fm.json"
+    r = subprocess.run([sys.executable, str(script), "--weights", str(tmp_path / "run" / "last.pt"), "--clips", "2",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(out.read_text())
+    assert d["clips"] == 2 and len(d["per_clip"]) == 2
+    for row in d["per_clip"]:
+        assert all(np.isfinite(v) for v in row.values())
+        for name in ("unet", "image"):
+            assert row[f"{name}_start_px"] > 0 and row[f"{name}_spread"] > 0
+            assert row[f"{name}_fm_from_truth"] >= 0
