@@ -2,9 +2,10 @@
 
 Why: the paper's ``L_metric`` (the feature residual ``|F_i(x_i) - F_j(x_j)|`` at the estimated
 correspondences) is smallest for constant features, and our U-Net collapsed to exactly that: after stage 2
-its per-pixel spread was about 0.0016 against channel offsets of 0.12, so the feature-metric factor held
-no information and its optimum, solved from the ground truth, lay about 5 cm away on 320x192 validation
-clips (a scratch diagnostic of session 14; the raw image did better). This loss asks instead for what the
+its maps' spatial spread was about 0.0016 per channel against 0.13 between the channels' means, and one
+Gauss-Newton step on them moved a shifted correspondence further from the truth, not nearer
+(``launch_scripts/bench_fm_optimum.py``, ``logs/fm_optimum_stage3_320b.json``). So the feature-metric
+factor held almost no information. This loss asks instead for what the
 DBA needs of the features: from a correspondence shifted off the ground truth, one Gauss-Newton step on
 the feature residual (the same residual, bilinear samples and central-difference gradients as
 :func:`frontend.dba.linearise`) should land on the ground truth. Constant features cannot move the point,
