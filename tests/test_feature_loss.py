@@ -96,9 +96,22 @@ def test_stage2_adds_the_feature_loss_when_weighted(tmp_path):
     cfg = TrainConfig(stage=2, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1,
                       init_from=str(prev), losses=LossWeights(feature_gn=0.5))
     m = Trainer(tmp_path / "s2", cfg, TINY).train_step()
-    assert np.isfinite(m["loss"]) and m["feature_start_px"] > 0 and np.isfinite(m["feature_gn"])
+    assert np.isfinite(m["loss"]) and m["feature_start_px"] > 0 and m["feature_gn"] > 0
     m0 = Trainer(tmp_path / "s2b", replace(cfg, losses=LossWeights()), TINY).train_step()
     assert "feature_gn" not in m0
+    # the same weights, clip and solver run: the two losses differ by exactly the weighted term
+    assert m["loss"] - m0["loss"] == pytest.approx(0.5 * m["feature_gn"], rel=1e-4)
+
+
+def test_a_resume_keeps_appearance_only(tmp_path):
+    prev = _stage1_checkpoint(tmp_path)
+    cfg = TrainConfig(stage=2, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-3,
+                      init_from=str(prev), appearance_only=True)
+    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
+    resumed = Trainer(tmp_path / "run", replace(cfg, steps=2, appearance_only=False), TINY)
+    assert resumed.cfg.appearance_only and resumed.step == 1
+    m = resumed.train_step()
+    assert "feature_landing_px" in m and "pose" not in m
 
 
 def test_bench_fm_optimum_writes_both_feature_sources_per_clip(tmp_path):
@@ -121,4 +134,4 @@ def test_bench_fm_optimum_writes_both_feature_sources_per_clip(tmp_path):
         assert all(np.isfinite(v) for v in row.values())
         for name in ("unet", "image"):
             assert row[f"{name}_start_px"] > 0 and row[f"{name}_spread"] > 0
-            assert row[f"{name}_fm_from_truth"] >= 0
+    assert d["per_clip"][0]["image_offset_spread"] == 0.0  # one channel: no spread between channels

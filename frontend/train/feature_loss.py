@@ -2,14 +2,18 @@
 
 Why: the paper's ``L_metric`` (the feature residual ``|F_i(x_i) - F_j(x_j)|`` at the estimated
 correspondences) is smallest for constant features, and our U-Net collapsed to exactly that: after stage 2
-its maps' spatial spread was about 0.0016 per channel against 0.13 between the channels' means, and one
-Gauss-Newton step on them moved a shifted correspondence further from the truth, not nearer
-(``launch_scripts/bench_fm_optimum.py``, ``logs/fm_optimum_stage3_320b.json``). So the feature-metric
-factor held almost no information. This loss asks instead for what the
-DBA needs of the features: from a correspondence shifted off the ground truth, one Gauss-Newton step on
-the feature residual (the same residual, bilinear samples and central-difference gradients as
-:func:`frontend.dba.linearise`) should land on the ground truth. Constant features cannot move the point,
-so they score the shift itself, the worst value.
+its maps' spatial spread was about 0.0016 per channel against 0.13 between the channels' means
+(``launch_scripts/bench_fm_optimum.py``, ``logs/fm_optimum_stage3_320b.json``), so the feature-metric factor
+held almost no information. This loss asks instead for what the DBA needs of the features: from a
+correspondence shifted off the ground truth, one Gauss-Newton step on the feature residual (the same
+residual, bilinear samples and central-difference gradients as :func:`frontend.dba.linearise`) should land
+on the ground truth. Constant features cannot move the point, so they score the shift itself; informative
+ones can land nearer (or, outside their basin, further: the raw image lands about 6 px away from a 3 px
+shift on 320x192 clips).
+
+Limits: the step is scale-free (the damping is relative), so the loss does not resist a shrinking
+amplitude, which the DBA's rows do feel; and ``valid_gt`` marks points inside frame j, not occlusion, so
+occluded points are trained to match their occluder.
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ def feature_gn_loss(app: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, coord
     Args:
         app: (N,C,H,W) full-resolution appearance features; ii, jj: (E,) edges (source i, target j).
         coords_gt: (E,h,w,2) ground-truth correspondences in frame j (grid pixels); valid_gt: (E,h,w) 1 where
-            the point is seen in frame j.
+            the point has a depth and projects inside frame j (occlusion is not checked).
         gen: the shifts' random generator (seeded by the clip, so the loss is part of the data stream).
         max_offset: shifts are uniform in [-max_offset, max_offset] full-resolution pixels per axis.
     Returns:

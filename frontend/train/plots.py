@@ -9,7 +9,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-CURVES = ("loss", "trans_err", "flow_epe", "target_epe", "start_epe", "repro")
+CURVES = ("loss", "trans_err", "flow_epe", "target_epe", "start_epe", "repro", "feature_landing_px")
 SMOOTH_WINDOW = 25
 
 

@@ -220,7 +220,8 @@ class Trainer:
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
-            for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data"):
+            for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
+                        "appearance_only"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
