@@ -36,3 +36,29 @@ def whole_and_resumed(tmp_path):
         return whole, resumed, resumed_at
 
     return run
+
+
+@pytest.fixture
+def bench_on_tiny_checkpoint(tmp_path):
+    """``run(script, clips) -> dict``: the JSON that ``launch_scripts/<script>`` writes for a one-step stage-1
+    checkpoint of the tiny network (64x48, 7 frames, torch seed 0), run as a subprocess on ``clips`` clips."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from frontend.net.config import TINY_NET
+    from frontend.train.trainer import TrainConfig, Trainer
+
+    def run(script: str, clips: int) -> dict:
+        cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=2, edge_radius=1)
+        torch.manual_seed(0)
+        Trainer(tmp_path / "run", cfg, TINY_NET).run(progress=False)
+        path = Path(__file__).resolve().parents[1] / "launch_scripts" / script
+        out = tmp_path / f"{Path(script).stem}.json"
+        r = subprocess.run([sys.executable, str(path), "--weights", str(tmp_path / "run" / "last.pt"), "--clips",
+                            str(clips), "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        return json.loads(out.read_text())
+
+    return run

@@ -409,21 +409,8 @@ def test_bench_dba_oracle_at_another_resolution(tmp_path):
     assert bad.returncode != 0 and "multiple of 8" in bad.stderr
 
 
-def test_bench_fixed_point_writes_both_errors_per_clip(tmp_path):
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=2, edge_radius=1)
-    torch.manual_seed(0)
-    Trainer(tmp_path / "run", cfg, TINY).run(progress=False)
-    script = Path(__file__).resolve().parents[1] / "launch_scripts" / "bench_fixed_point.py"
-    out = tmp_path / "fp.json"
-    r = subprocess.run([sys.executable, str(script), "--weights", str(tmp_path / "run" / "last.pt"), "--clips", "2",
-                        "--out", str(out)], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    d = json.loads(out.read_text())
+def test_bench_fixed_point_writes_both_errors_per_clip(bench_on_tiny_checkpoint):
+    d = bench_on_tiny_checkpoint("bench_fixed_point.py", 2)
     assert d["clips"] == 2 and len(d["per_clip"]) == 2
     for row in d["per_clip"]:
         assert all(np.isfinite(v) for k, v in row.items() if k != "weight_unseen")  # NaN if every point is seen

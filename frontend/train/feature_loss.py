@@ -41,6 +41,11 @@ class FeatureGnResult:
     start_px: float
     landing_px: float
 
+    def metrics(self) -> dict[str, float]:
+        """The training log's columns of this loss."""
+        return {"feature_gn": float(self.loss.detach()), "feature_start_px": self.start_px,
+                "feature_landing_px": self.landing_px}
+
 
 def feature_gn_loss(app: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, coords_gt: torch.Tensor,
                     valid_gt: torch.Tensor, gen: torch.Generator,

@@ -344,12 +344,10 @@ class Trainer:
             gen = torch.Generator().manual_seed(self.clip_seed())  # the perturbation is part of the data
             return flow_refine_loss(model, clip, gen, FlowPretrainSettings(iters=c.iters,
                                                                            net_dtype=self.net_dtype))
-        gn_gen = torch.Generator().manual_seed(self.clip_seed() + FEATURE_GN_SEED_OFFSET)
         if c.appearance_only:
-            app = in_precision(self.net_dtype, clip.images.dtype, model.unet, normalise_images(clip.images))
-            gn = feature_gn_loss(app, clip.ii, clip.jj, clip.coords_gt, clip.valid_gt, gn_gen)
-            return gn.loss, {"feature_gn": float(gn.loss.detach()), "feature_start_px": gn.start_px,
-                             "feature_landing_px": gn.landing_px}
+            gn = self._feature_gn(in_precision(self.net_dtype, clip.images.dtype, model.unet,
+                                               normalise_images(clip.images)), clip)
+            return gn.loss, gn.metrics()
         kicks = None
         if c.state_noise > 0 and c.stage in (1, 2):
             # its own stream (offset seed), so the kicks do not change the clip's other random draws
@@ -365,11 +363,16 @@ class Trainer:
         loss, metrics = clip_loss(res.states, clip.G_gt, clip.coords_gt, clip.valid_gt, clip.ii, clip.jj, res.app,
                                   weights)
         if c.stage == 2 and weights.feature_gn > 0 and res.app is not None:
-            gn = feature_gn_loss(res.app, clip.ii, clip.jj, clip.coords_gt, clip.valid_gt, gn_gen)
+            gn = self._feature_gn(res.app, clip)
             loss = loss + weights.feature_gn * gn.loss
-            metrics.update(feature_gn=float(gn.loss.detach()), feature_start_px=gn.start_px,
-                           feature_landing_px=gn.landing_px)
+            metrics.update(gn.metrics())
         return loss, metrics
+
+    def _feature_gn(self, app: torch.Tensor, clip):
+        """The feature Gauss-Newton loss of ``app`` (N,C,H,W) on this step's clip, its shifts drawn from
+        their own stream (offset seed), so they do not change the clip's other random draws."""
+        gen = torch.Generator().manual_seed(self.clip_seed() + FEATURE_GN_SEED_OFFSET)
+        return feature_gn_loss(app, clip.ii, clip.jj, clip.coords_gt, clip.valid_gt, gen)
 
     def _clock(self) -> float:
         """Wall time (s) once queued device work has finished (CUDA runs asynchronously)."""
