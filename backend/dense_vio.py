@@ -27,7 +27,7 @@ from dvi_common.errors import DataError
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
 
 from .dense_factor import DenseVisualFactor
-from .dense_visual import DEPTH_DAMPING, EdgeData, grid_intrinsics, reduce_source
+from .dense_visual import DEPTH_DAMPING, FM_BASIN_PX, EdgeData, grid_intrinsics, reduce_source
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
 from .window_solvers import Isam2Window, LmWindow, SolverOptions, copy_state
@@ -72,6 +72,8 @@ class DenseVioConfig:
     Attributes:
         window: keyframes kept; lm_iterations: LM iterations per packet.
         fm_scale: global feature-metric weight (0 disables the factor even when w^f is sent).
+        fm_gate_px: the feature-metric factor's gate on the re-projection misfit (full-resolution px; 0: no
+            gate; :func:`backend.dense_visual.reduce_source`).
         first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
         first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
         gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases, around zero; for the gyro
@@ -93,6 +95,7 @@ class DenseVioConfig:
     window: int = 8
     lm_iterations: int = 3
     fm_scale: float = 1.0
+    fm_gate_px: float = FM_BASIN_PX
     first_pose_sigma: tuple[float, float] = (1e-3, 1e-3)
     first_velocity_sigma: float = 0.1
     gyro_bias_sigma: float = 0.01
@@ -361,7 +364,7 @@ class DenseVioBackend:
                         fw[es].astype(float) if use_fm else None)
         red = reduce_source(src, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
                             self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping,
-                            kf.disp_obs, kf.disp_weight)
+                            kf.disp_obs, kf.disp_weight, self.cfg.fm_gate_px)
         return DenseVisualFactor(red, T_wb, self.T_bc, node_keyframe=lambda nd: nd[0],
                                  node_T_bc=lambda nd: self.T_bcs[nd[1]])
 

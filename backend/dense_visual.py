@@ -6,7 +6,9 @@ with edges (i -> j):
 
 - re-projection rows ``x*_ij - proj(T_cw_j T_cw_i^-1 X(x_i, d_i))`` (2 per grid point), weights w^r;
 - feature-metric rows ``F_i(x_i) - F_j(proj(...))`` (C per grid point, full-resolution appearance maps
-  sampled bilinearly), weights ``fm_scale * w^f``.
+  sampled bilinearly), weights ``fm_scale * w^f`` times the gate ``1 / (1 + (|x*_ij - proj| / basin)^2)``
+  on the re-projection misfit (full-resolution px): the factor refines only where the flow has converged
+  to within the basin its features were trained for (``frontend.dba.fm_gate``).
 
 Every row depends on the inverse depth ``d_i`` of its own grid point only, so the depth block of the
 normal equations is diagonal and eliminating it (Schur complement) leaves a dense quadratic on the
@@ -29,6 +31,8 @@ GRID_OFFSET = (GRID_STRIDE - 1) / 2.0
 MIN_Z = 0.1  # points closer than this (homogeneous z) in either camera are invalid
 DEPTH_DAMPING = 1e-3  # added to the depth diagonal: keeps unobserved depths put (frontend's eta)
 MIN_DISP = 1e-3  # inverse-depth floor after a back-substituted update
+FM_BASIN_PX = 4.0
+"""Feature-metric gate radius, full-resolution px (as the frontend's ``frontend.dba.FM_BASIN_PX``)."""
 
 
 @dataclass
@@ -159,7 +163,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
                   targets: list[int], data: EdgeData, feats: dict[int, np.ndarray] | None = None,
                   fm_scale: float = 0.0, fixed: frozenset[int] | set[int] = frozenset(),
                   depth_damping: float = DEPTH_DAMPING, disp_obs: np.ndarray | None = None,
-                  disp_weight: np.ndarray | None = None) -> ReducedSystem:
+                  disp_weight: np.ndarray | None = None, fm_gate_px: float = FM_BASIN_PX) -> ReducedSystem:
     """Linearise every edge (source -> j in ``targets``) and eliminate the source's inverse depth.
 
     Args:
@@ -169,6 +173,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         fixed: keyframes whose poses are held (conditioned on, not variables).
         disp_obs, disp_weight: (h,w) measured inverse depth (RGB-D) and its information (0: not measured):
             prior rows ``disp_obs - d`` on the source's depth, which the Schur complement folds in.
+        fm_gate_px: the feature-metric gate's basin (full-resolution px); 0 turns the gate off.
     """
     h, w = disp.shape
     P = h * w
@@ -198,7 +203,11 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
             inside = (cf[..., 0] >= 0) & (cf[..., 0] <= Wf - 1) & (cf[..., 1] >= 0) & (cf[..., 1] <= Hf - 1)
             nC = feats[j].shape[0]
             rs.append(f_src - bilinear(feats[j], cf))
-            Ws.append(np.repeat((fm_scale * data.fweights[e] * valid * inside)[..., None], nC, -1))
+            w_fm = fm_scale * data.fweights[e] * valid * inside
+            if fm_gate_px > 0:
+                misfit2 = (((data.targets[e] - coords) * GRID_STRIDE) ** 2).sum(-1)
+                w_fm = w_fm / (1.0 + misfit2 / fm_gate_px ** 2)
+            Ws.append(np.repeat(w_fm[..., None], nC, -1))
             Jis.append(grad @ Ji), Jjs.append(grad @ Jj), Jzs.append((grad @ Jz[..., None])[..., 0])
         r = np.concatenate(rs, -1).reshape(P, -1)
         Wt = np.concatenate(Ws, -1).reshape(P, -1)

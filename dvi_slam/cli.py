@@ -136,6 +136,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     if bad_size:
         raise DataError(f"eval-clips: {bad_size}")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
+    if args.fm_gate_px is not None:
+        values["fm_gate_px"] = args.fm_gate_px
     if args.weights:
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
         s = settings_for_checkpoint(ck, **values)
@@ -430,6 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--frame-step", type=int, default=2, help="dataset frames between clip frames")
     c.add_argument("--fm", choices=["off", "fixed", "schedule", "learned"], default="off",
                    help="feature-metric factor")
+    c.add_argument("--fm-gate-px", type=float, default=None,
+                   help="basin (full-resolution px) of the feature-metric factor's gate on the re-projection "
+                        "misfit; 0 turns the gate off (default: frontend.dba.FM_BASIN_PX)")
     c.add_argument("--imu", choices=["off", "fixed", "learned"], default="off",
                    help="IMU factor (first pose fixed instead of two)")
     c.add_argument("--json", action="store_true")

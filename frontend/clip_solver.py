@@ -7,7 +7,7 @@ last fixed pose and inverse depths at a constant, as in training (DROID style).
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass, fields, is_dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -204,8 +204,6 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
     if solver_grad and use_imu:
         raise ValueError("solver_grad is for visual clips: the IMU step is not differentiable in its state")
     if use_imu:
-        from dataclasses import replace
-
         from .dba import vi_dba_step
 
         vel = vel0.to(G0.dtype) if vel0 is not None else G0.new_zeros(G0.shape[0], 3)
@@ -247,7 +245,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         weight = w_r.permute(0, 2, 3, 1)
         scale = fm_scale_for(fm_mode, it, iters, fm_base)
         fweight = w_f[:, 0] if fm_mode == "learned" else torch.ones_like(w_f[:, 0])
-        s = DbaSettings(settings.lm, settings.ep, settings.eta, scale)
+        s = replace(settings, fm_scale=scale)
         if use_imu:
             w_pair = w_u[pair_edge] if imu_mode == "learned" else w_u.new_ones(len(pair_edge))
             terms = replace(imu, weight=w_pair.double())

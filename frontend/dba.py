@@ -25,6 +25,9 @@ GRID_STRIDE = 8
 """Full-resolution pixels per grid cell: full = STRIDE * grid + GRID_OFFSET."""
 GRID_OFFSET = (GRID_STRIDE - 1) / 2.0
 MIN_DISP = 1e-3  # inverse depth floor after an update (points at most 1 km away)
+FM_BASIN_PX = 4.0
+"""Full-resolution px within which the feature-metric step is trained to pull a correspondence to the truth
+(the feature loss's largest shift) and so the radius of the feature-metric gate."""
 
 
 @dataclass
@@ -36,12 +39,15 @@ class DbaSettings:
         ep: additive pose damping.
         eta: additive inverse-depth damping (keeps unobserved depths put).
         fm_scale: global multiplier of the feature-metric weights (0 disables the factor).
+        fm_gate_px: basin (full-resolution px) of the feature-metric gate on the re-projection misfit
+            (:func:`fm_gate`); 0 turns the gate off (the factor then pulls wherever the flow is).
     """
 
     lm: float = 1e-4
     ep: float = 0.1
     eta: float = 1e-3
     fm_scale: float = 1.0
+    fm_gate_px: float = FM_BASIN_PX
 
 
 def grid_to_full(coords: torch.Tensor) -> torch.Tensor:
@@ -132,6 +138,27 @@ def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
     return AppearanceMaps(torch.cat([feats, gx, gy], 1))
 
 
+def fm_gate(target: torch.Tensor, coords: torch.Tensor, basin_px: float) -> torch.Tensor:
+    """Per-point weight of the feature-metric factor from the re-projection misfit ``target - coords``.
+
+    The feature-metric residual is linearised around the current projection and only pulls toward the truth
+    within the basin its features were trained for (the feature loss shifts correspondences by up to
+    ``FM_BASIN_PX``). Where the network's target is still further than that from the projection, the
+    features' gradient points into an arbitrary neighbouring basin, and an early, consistent pull there can
+    drag a frame off (a pose lost while the flow is still converging). The gate
+    ``1 / (1 + (|target - coords| / basin)^2)`` (full-resolution px) keeps the factor as the local refinement
+    it is: near 1 once the two factors agree, 1/2 at the basin's edge, vanishing beyond. Constant in the step
+    (detached), like the weights of IRLS.
+
+    Args:
+        target, coords: (E,h,w,2) grid coordinates; basin_px: the basin radius (> 0), full-resolution px.
+    Returns:
+        (E,h,w) gate in (0, 1].
+    """
+    e2 = ((target.detach() - coords.detach()) * GRID_STRIDE).square().sum(-1)
+    return 1.0 / (1.0 + e2 / basin_px ** 2)
+
+
 def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fweight=None,
               settings: DbaSettings | None = None):
     """Stack all residual rows with their Jacobians.
@@ -164,8 +191,12 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
         H_full, W_full = maps.stacked.shape[-2:]
         inside = ((cf[..., 0] >= 0) & (cf[..., 0] <= W_full - 1) & (cf[..., 1] >= 0)
                   & (cf[..., 1] <= H_full - 1)).to(coords.dtype)
-        rs.append(fi - fj)
-        Ws.append((s.fm_scale * fweight * valid * inside)[..., None].expand(E, h, w, C))
+        res = fi - fj
+        wf = s.fm_scale * fweight * valid * inside
+        if s.fm_gate_px > 0 and target is not None:
+            wf = wf * fm_gate(target, coords, s.fm_gate_px)
+        rs.append(res)
+        Ws.append(wf[..., None].expand(E, h, w, C))
         Jis.append(grad @ Ji), Jjs.append(grad @ Jj)
         Jzs.append((grad @ Jz[..., None])[..., 0])
     r = torch.cat(rs, -1).reshape(E, h * w, -1)

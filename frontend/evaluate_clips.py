@@ -15,6 +15,7 @@ import torch
 from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 
 from .clip_solver import run_clip
+from .dba import FM_BASIN_PX, DbaSettings
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
 from .train.data import HELD_OUT_SEED_START, ClipTensors, add_imu_terms, make_clip_tensors, synthetic_clip
@@ -35,6 +36,7 @@ class ClipEvalSettings:
     frame_step: int = DEFAULT_FRAME_STEP
     fm_mode: str = "off"
     fm_base: float = 1.0
+    fm_gate_px: float = FM_BASIN_PX
     imu_mode: str = "off"
 
     @property
@@ -127,7 +129,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
         for c in clips:
             c = c.to(dev)
             res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.fixed_poses, s.iters,
-                           fm_mode=s.fm_mode, fm_base=s.fm_base, imu=c.imu, imu_mode=s.imu_mode, vel0=c.vel0)
+                           fm_mode=s.fm_mode, fm_base=s.fm_base, imu=c.imu, imu_mode=s.imu_mode, vel0=c.vel0,
+                           settings=DbaSettings(fm_gate_px=s.fm_gate_px))
             last = res.states[-1]
             pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)))
             curves.append([float(free_pose_translation_error(st.G, c.G_gt, s.fixed_poses)) for st in res.states])
@@ -137,7 +140,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
                 fe0.append(float(flow_epe(zero, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
                 fe1.append(float(flow_epe(last.coords, c.coords_gt, c.valid_gt)) * ENCODER_STRIDE)
-    out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "imu_mode": s.imu_mode,
+    out = {"clips": len(clips), "iters": s.iters, "fm_mode": s.fm_mode, "fm_gate_px": s.fm_gate_px,
+           "imu_mode": s.imu_mode,
            "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
            "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1)),
            # the loop's convergence: mean / median over clips after each iteration

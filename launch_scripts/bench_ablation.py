@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from frontend.dba import FM_BASIN_PX
 from frontend.evaluate_clips import evaluate_clips, settings_for_checkpoint, synthetic_clips
 from frontend.train.trainer import load_model
 
@@ -40,20 +41,24 @@ def main() -> None:
     ap.add_argument("--out", default="logs/ablation.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--fm-gate-px", type=float, default=FM_BASIN_PX,
+                    help="feature-metric gate basin (full-resolution px); 0 turns the gate off")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model, ck = load_model(args.weights)
     rows = []
     clip_cache: dict[bool, list] = {}
     for name, fm, imu in ROWS:
-        s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=fm, imu_mode=imu)
+        s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=fm, imu_mode=imu,
+                                   fm_gate_px=args.fm_gate_px)
         clips = clip_cache.setdefault(s.with_imu, synthetic_clips(s))
         t0 = time.time()
         res = evaluate_clips(model, clips, s, device=args.device)
         res.update(row=name, seconds=round(time.time() - t0, 1))
         rows.append(res)
         print(f"{name}: {res['pose_err_init']:.3f} -> {res['pose_err_final']:.3f} m", flush=True)
-    out = {"weights": args.weights, "step": ck.get("step"), "clips": args.clips, "rows": rows}
+    out = {"weights": args.weights, "step": ck.get("step"), "clips": args.clips, "fm_gate_px": args.fm_gate_px,
+           "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     print("\n| variant | fixed poses | pose err init (m) | pose err final (m) | median final (m) | flow EPE final (px) |")

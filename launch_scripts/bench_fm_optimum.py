@@ -5,7 +5,8 @@ for reference, the raw grey image as the features:
 - ``fm_from_truth``: pose error (m) after DBA steps on the feature-metric residual alone (w^f = 1), started
   at the ground-truth poses and grid inverse depths. Features whose optimum is the truth stay there.
 - ``fm_refines_B``: the same steps started from where the re-projection-only loop ends (``B``).
-- ``B_plus_fm``: those steps with the loop's last targets and w^r added (fm at w^f = 1 next to re-projection).
+- ``B_plus_fm``: those steps with the loop's last targets and w^r added (fm at w^f = 1 next to re-projection,
+  gated by the re-projection misfit as in the loop: :func:`frontend.dba.fm_gate`).
 - ``landing_px`` / ``start_px``: one Gauss-Newton step per point from ground-truth correspondences shifted by
   up to 4 full-resolution pixels (:func:`frontend.train.feature_loss.feature_gn_loss`), mean distance to the
   truth after and before.

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
 from frontend import lie_torch as lie
-from frontend.dba import DbaSettings, dba_step, linearise, reprojection_cost
+from frontend.dba import FM_BASIN_PX, GRID_STRIDE, DbaSettings, dba_step, linearise, reprojection_cost
 from frontend.projective import projective_transform
 
 pytestmark = pytest.mark.usefixtures("float64")  # these checks need float64 (tests/conftest.py)
@@ -164,3 +166,47 @@ def test_sample_frames_equals_indexing_values_and_gradients():
     g_want = torch.autograd.grad((want * probe).sum(), (maps, coords))
     for a, b in zip(g_got, g_want):
         assert torch.allclose(a, b, atol=1e-10)
+
+
+def _smooth_features(n, h, w):
+    yy, xx = _full_res_grid(n, h, w)
+    return torch.stack([torch.stack([torch.sin(0.03 * xx + 0.02 * yy + k), torch.cos(0.015 * xx - 0.035 * yy + k)])
+                        for k in range(n)])
+
+
+def test_feature_metric_gate_follows_reprojection_misfit():
+    """The feature-metric rows' weight is w^f times 1/(1 + (misfit/basin)^2) of the re-projection misfit
+    (full-resolution px): 1 where target and projection agree, 1/2 at the basin's edge; re-projection rows
+    are untouched."""
+    G, disps, intr, ii, jj, g = _problem(seed=6)
+    feats = _smooth_features(4, 6, 8)
+    coords, _ = projective_transform(G, disps, intr, ii, jj)
+    fweight = 0.2 + torch.rand(coords.shape[:-1], generator=g)
+    misfit_px = torch.where(torch.rand(coords.shape[:-1], generator=g) < 0.5, 0.0, FM_BASIN_PX)
+    target = coords + torch.stack([misfit_px, torch.zeros_like(misfit_px)], -1) / GRID_STRIDE
+    weight = torch.ones_like(target)
+    _, W_gate, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings())
+    _, W_free, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings(fm_gate_px=0))
+    assert torch.equal(W_gate[..., :2], W_free[..., :2])
+    expected = torch.where(misfit_px > 0, 0.5, 1.0).reshape(len(ii), -1, 1)
+    used = W_free[..., 2:] > 0
+    assert used.any()
+    assert torch.allclose(W_gate[..., 2:][used], (W_free[..., 2:] * expected)[used], atol=1e-12)
+
+
+def test_feature_metric_gate_keeps_unconverged_flow_from_following_features():
+    """Targets far outside the basin (every point 40 px off): the gated feature-metric factor hardly moves the
+    step away from the re-projection-only one, while the ungated factor does."""
+    G, disps, intr, ii, jj, g = _problem(seed=7)
+    feats = _smooth_features(4, 6, 8)
+    coords, _ = projective_transform(G, disps, intr, ii, jj)
+    target = coords + 40.0 / GRID_STRIDE * torch.nn.functional.normalize(torch.randn(coords.shape, generator=g), dim=-1)
+    weight = torch.full_like(target, 0.05)
+    fweight = torch.ones(coords.shape[:-1])
+    s = DbaSettings(lm=1e-4, ep=1e-6, eta=1e-6)
+    G_rep, _ = dba_step(G, disps, intr, ii, jj, 1, target, weight, settings=s)
+    G_gate, _ = dba_step(G, disps, intr, ii, jj, 1, target, weight, feats, fweight, s)
+    G_free, _ = dba_step(G, disps, intr, ii, jj, 1, target, weight, feats, fweight, replace(s, fm_gate_px=0))
+    d_gate = float((G_gate - G_rep).abs().max())
+    d_free = float((G_free - G_rep).abs().max())
+    assert d_free > 1e-3 and d_gate < 0.05 * d_free

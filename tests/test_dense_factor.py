@@ -4,6 +4,8 @@ and with CombinedImuFactor."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
@@ -11,12 +13,13 @@ import torch
 from gtsam.symbol_shorthand import B, V, X
 
 from backend.dense_factor import DenseVisualFactor, camera_tangent_map
+from backend.dense_visual import FM_BASIN_PX as BACKEND_FM_BASIN_PX
 from backend.dense_visual import EdgeData, bilinear, project, reduce_source
 from dvi_common.data.types import EUROC_IMU_NOISE as N
 from dvi_common.geometry import make_T
 from dvi_common.synth.imu import GRAVITY_W
 from frontend import lie_torch as lie
-from frontend.dba import DbaSettings, ImuTerms, dba_step, sample_features, vi_dba_step
+from frontend.dba import FM_BASIN_PX, DbaSettings, ImuTerms, dba_step, fm_gate, sample_features, vi_dba_step
 from frontend.imu_torch import preintegrate
 from frontend.projective import projective_transform
 
@@ -101,7 +104,7 @@ def test_camera_tangent_map_is_exact():
     assert np.allclose(_se3(camera_tangent_map(T_bc) @ xi) @ T_cw, T_cw_new, atol=1e-12)
 
 
-def _factors(G, disps, intr, ii, jj, tgt, wr, wf, feats, T_bc, fixed):
+def _factors(G, disps, intr, ii, jj, tgt, wr, wf, feats, T_bc, fixed, fm_gate_px=FM_BASIN_PX):
     """One DenseVisualFactor per source keyframe (camera poses G, T_wb = G^-1 T_bc^-1)."""
     T_cw = {k: G[k] for k in range(len(G))}
     T_wb = {k: np.linalg.inv(G[k]) @ np.linalg.inv(T_bc) for k in range(len(G))}
@@ -110,7 +113,7 @@ def _factors(G, disps, intr, ii, jj, tgt, wr, wf, feats, T_bc, fixed):
     for s in range(len(G)):
         e = np.nonzero(ii == s)[0]
         red = reduce_source(s, T_cw, disps[s], intr, list(jj[e]), EdgeData(tgt[e], wr[e], wf[e]), fe,
-                            UNDAMPED.fm_scale, fixed, UNDAMPED.eta)
+                            UNDAMPED.fm_scale, fixed, UNDAMPED.eta, fm_gate_px=fm_gate_px)
         out.append(DenseVisualFactor(red, T_wb, T_bc))
     return out, T_wb
 
@@ -148,12 +151,23 @@ def _gn_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.V
     return values.retract(graph.linearize(values).optimize())
 
 
-def test_gauss_newton_step_matches_torch_mirror():
-    """Visual-only: GTSAM with one dense factor per source == frontend.dba.dba_step (same damping eta)."""
+def test_feature_metric_gate_constants_agree_and_gate_is_active():
+    """Both sides gate with the same basin, and on the parity problem the gate really changes the weights."""
+    assert BACKEND_FM_BASIN_PX == FM_BASIN_PX
+    G, disps, intr, ii, jj, tgt, *_ = _problem(seed=5, n=5)
+    coords, _ = projective_transform(_t(G), _t(disps), _t(intr), _t(ii).long(), _t(jj).long())
+    g = fm_gate(_t(tgt), coords, FM_BASIN_PX)
+    assert float(g.min()) < 0.8 and float(g.max()) > 0.95
+
+
+@pytest.mark.parametrize("fm_gate_px", [0.0, FM_BASIN_PX])
+def test_gauss_newton_step_matches_torch_mirror(fm_gate_px):
+    """Visual-only: GTSAM with one dense factor per source == frontend.dba.dba_step (same damping eta), with
+    and without the feature-metric gate."""
     G, disps, intr, ii, jj, tgt, wr, wf, feats = _problem(seed=5, n=5)
     T_bc = _T_bc()
     n_fixed = 2
-    facs, T_wb = _factors(G, disps, intr, ii, jj, tgt, wr, wf, feats, T_bc, frozenset(range(n_fixed)))
+    facs, T_wb = _factors(G, disps, intr, ii, jj, tgt, wr, wf, feats, T_bc, frozenset(range(n_fixed)), fm_gate_px)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for f in facs:
@@ -162,7 +176,7 @@ def test_gauss_newton_step_matches_torch_mirror():
         values.insert(X(k), gtsam.Pose3(T_wb[k]))
     new = _gn_step(graph, values)
     G_t, d_t = dba_step(_t(G), _t(disps), _t(intr), _t(ii).long(), _t(jj).long(), n_fixed, _t(tgt),
-                        _t(wr), _t(feats), _t(wf), UNDAMPED)
+                        _t(wr), _t(feats), _t(wf), replace(UNDAMPED, fm_gate_px=fm_gate_px))
     for k in range(n_fixed, len(G)):
         G_g = np.linalg.inv(new.atPose3(X(k)).matrix() @ T_bc)
         assert np.allclose(G_g, G_t[k].numpy(), atol=1e-8), k

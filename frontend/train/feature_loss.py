@@ -22,11 +22,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ..dba import appearance_maps, grid_to_full, sample_at_grid, sample_frames
+from ..dba import FM_BASIN_PX, appearance_maps, grid_to_full, sample_at_grid, sample_frames
 
-MAX_OFFSET_PX = 4.0
+MAX_OFFSET_PX = FM_BASIN_PX
 """Largest shift (full-resolution pixels, each axis) of the starting correspondence: half a grid cell, about
-the flow error the loop leaves (0.2-0.5 grid pixels)."""
+the flow error the loop leaves (0.2-0.5 grid pixels). The DBA's feature-metric gate uses the same radius."""
 RELATIVE_DAMPING = 0.01  # of the mean diagonal of each point's 2x2 Gauss-Newton matrix (scale-free step)
 HUBER_PX = 1.0  # quadratic below, linear above (full-resolution pixels)
 CAP_FACTOR = 3.0  # landing errors above CAP_FACTOR * MAX_OFFSET_PX count as that (a wild step adds nothing)
