@@ -7,7 +7,10 @@ scale) and start from the ground-truth first velocity. Writes one JSON with ever
 Markdown table.
 
 Usage: python launch_scripts/bench_ablation.py --weights checkpoints/stage3/last.pt [--clips 16]
-       [--out logs/ablation.json] [--threads 2]
+       [--out logs/ablation.json] [--threads 2] [--rows 1,4,7]
+
+``--rows`` runs a subset (1-based, in the order above), e.g. after a stage-2 run only the rows whose modules
+it trained (the U-Net and the w^f head: rows 2-4 and 7); the other rows are those of the parent weights.
 """
 
 from __future__ import annotations
@@ -41,14 +44,18 @@ def main() -> None:
     ap.add_argument("--out", default="logs/ablation.json")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--rows", default=None, help="comma-separated 1-based row numbers (default: all)")
     ap.add_argument("--fm-gate-px", type=float, default=FM_BASIN_PX,
                     help="feature-metric gate basin (full-resolution px); 0 turns the gate off")
     args = ap.parse_args()
+    chosen = range(1, len(ROWS) + 1) if args.rows is None else [int(k) for k in args.rows.split(",")]
+    if any(not 1 <= k <= len(ROWS) for k in chosen):
+        raise SystemExit(f"--rows: numbers from 1 to {len(ROWS)}")
     torch.set_num_threads(args.threads)
     model, ck = load_model(args.weights)
     rows = []
     clip_cache: dict[bool, list] = {}
-    for name, fm, imu in ROWS:
+    for name, fm, imu in (ROWS[k - 1] for k in chosen):
         s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=fm, imu_mode=imu,
                                    fm_gate_px=args.fm_gate_px)
         clips = clip_cache.setdefault(s.with_imu, synthetic_clips(s))
