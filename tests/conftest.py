@@ -40,8 +40,9 @@ def whole_and_resumed(tmp_path):
 
 @pytest.fixture
 def bench_on_tiny_checkpoint(tmp_path):
-    """``run(script, clips) -> dict``: the JSON that ``launch_scripts/<script>`` writes for a one-step stage-1
-    checkpoint of the tiny network (64x48, 7 frames, torch seed 0), run as a subprocess on ``clips`` clips."""
+    """``run(script, clips, extra=()) -> dict``: the JSON that ``launch_scripts/<script>`` writes for a one-step
+    stage-1 checkpoint of the tiny network (64x48, 7 frames, torch seed 0), run as a subprocess with
+    ``--clips clips`` (omitted when None) and the arguments ``extra``."""
     import json
     import subprocess
     import sys
@@ -50,14 +51,15 @@ def bench_on_tiny_checkpoint(tmp_path):
     from frontend.net.config import TINY_NET
     from frontend.train.trainer import TrainConfig, Trainer
 
-    def run(script: str, clips: int) -> dict:
+    def run(script: str, clips: int | None, extra: tuple[str, ...] = ()) -> dict:
         cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=7, iters=2, edge_radius=1)
         torch.manual_seed(0)
         Trainer(tmp_path / "run", cfg, TINY_NET).run(progress=False)
         path = Path(__file__).resolve().parents[1] / "launch_scripts" / script
         out = tmp_path / f"{Path(script).stem}.json"
-        r = subprocess.run([sys.executable, str(path), "--weights", str(tmp_path / "run" / "last.pt"), "--clips",
-                            str(clips), "--out", str(out)], capture_output=True, text=True, timeout=300)
+        args = ([] if clips is None else ["--clips", str(clips)]) + list(extra)
+        r = subprocess.run([sys.executable, str(path), "--weights", str(tmp_path / "run" / "last.pt"), *args,
+                            "--out", str(out)], capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr
         return json.loads(out.read_text())
 

@@ -1,4 +1,5 @@
-"""launch_scripts/ablation_paired.py: paired per-clip statistics from bench_ablation JSON files."""
+"""Diagnostic scripts: paired per-clip statistics from bench_ablation JSON files (ablation_paired.py) and
+the per-iteration trace of one clip (trace_clip.py)."""
 
 from __future__ import annotations
 
@@ -42,3 +43,14 @@ def test_rows_from_two_files_and_bad_input(tmp_path):
     b.write_text(json.dumps({"rows": [_row("learned", "off", [0.05, 0.3])]}))
     ok = _run(str(a), str(b), "--pair", f"learned/off={a}:off/off")
     assert ok.returncode == 0 and "better on 1/2" in ok.stdout and "flow" not in ok.stdout
+
+
+def test_trace_clip_records_every_iteration_and_edge(bench_on_tiny_checkpoint):
+    d = bench_on_tiny_checkpoint("trace_clip.py", None, ("--clip", "3", "--fm", "off,learned", "--iters", "3"))
+    assert d["clip"] == 3 and [r["fm_mode"] for r in d["runs"]] == ["off", "learned"]
+    for r in d["runs"]:
+        assert len(r["pose_err"]) == len(r["flow_epe"]) == len(r["mean_w_f"]) == 3
+        assert all(v >= 0 for v in r["pose_err"] + r["flow_epe"] + r["target_epe"])
+        assert len(r["edges"]) > 0 and all(e["i"] != e["j"] for e in r["edges"])
+    off, learned = d["runs"]
+    assert off["pose_err"] != learned["pose_err"]  # the feature-metric factor changed the solve
