@@ -6,9 +6,9 @@ with edges (i -> j):
 
 - re-projection rows ``x*_ij - proj(T_cw_j T_cw_i^-1 X(x_i, d_i))`` (2 per grid point), weights w^r;
 - feature-metric rows ``F_i(x_i) - F_j(proj(...))`` (C per grid point, full-resolution appearance maps
-  sampled bilinearly), weights ``fm_scale * w^f`` times the gate ``1 / (1 + (|x*_ij - proj| / basin)^2)``
-  on the re-projection misfit (full-resolution px): the factor refines only where the flow has converged
-  to within the basin its features were trained for (``frontend.dba.fm_gate``).
+  sampled bilinearly), weights ``fm_scale * w^f`` times a gate on the re-projection misfit ``|x*_ij - proj|``
+  of the point and of the edge's median (:func:`fm_gate`): the factor refines only where the flow has
+  converged to within the basin its features were trained for.
 
 Every row depends on the inverse depth ``d_i`` of its own grid point only, so the depth block of the
 normal equations is diagonal and eliminating it (Schur complement) leaves a dense quadratic on the
@@ -159,6 +159,15 @@ class ReducedSystem:
         return (self.wz - self.E.T @ d) / self.C
 
 
+def fm_gate(target: np.ndarray, coords: np.ndarray, valid: np.ndarray, basin_px: float) -> np.ndarray:
+    """(h,w) feature-metric gate of one edge from the re-projection misfit ``m = |target - coords|``
+    (full-resolution px): ``1 / (1 + (m / basin)^2)`` for the point times the same of the median misfit over
+    the edge's valid points (as ``frontend.dba.fm_gate``). target, coords: (h,w,2) grid px; valid: (h,w)."""
+    m = np.linalg.norm((target - coords) * GRID_STRIDE, axis=-1)
+    edge = float(np.median(m[valid > 0])) if (valid > 0).any() else 0.0
+    return 1.0 / ((1.0 + (m / basin_px) ** 2) * (1.0 + (edge / basin_px) ** 2))
+
+
 def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, intr: np.ndarray,
                   targets: list[int], data: EdgeData, feats: dict[int, np.ndarray] | None = None,
                   fm_scale: float = 0.0, fixed: frozenset[int] | set[int] = frozenset(),
@@ -205,8 +214,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
             rs.append(f_src - bilinear(feats[j], cf))
             w_fm = fm_scale * data.fweights[e] * valid * inside
             if fm_gate_px > 0:
-                misfit2 = (((data.targets[e] - coords) * GRID_STRIDE) ** 2).sum(-1)
-                w_fm = w_fm / (1.0 + misfit2 / fm_gate_px ** 2)
+                w_fm = w_fm * fm_gate(data.targets[e], coords, valid, fm_gate_px)
             Ws.append(np.repeat(w_fm[..., None], nC, -1))
             Jis.append(grad @ Ji), Jjs.append(grad @ Jj), Jzs.append((grad @ Jz[..., None])[..., 0])
         r = np.concatenate(rs, -1).reshape(P, -1)

@@ -138,25 +138,32 @@ def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
     return AppearanceMaps(torch.cat([feats, gx, gy], 1))
 
 
-def fm_gate(target: torch.Tensor, coords: torch.Tensor, basin_px: float) -> torch.Tensor:
-    """Per-point weight of the feature-metric factor from the re-projection misfit ``target - coords``.
+def fm_gate(target: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor, basin_px: float) -> torch.Tensor:
+    """Per-point weight of the feature-metric factor from the re-projection misfit ``m = |target - coords|``.
 
     The feature-metric residual is linearised around the current projection and only pulls toward the truth
     within the basin its features were trained for (the feature loss shifts correspondences by up to
-    ``FM_BASIN_PX``). Where the network's target is still further than that from the projection, the
-    features' gradient points into an arbitrary neighbouring basin, and an early, consistent pull there can
-    drag a frame off (a pose lost while the flow is still converging). The gate
-    ``1 / (1 + (|target - coords| / basin)^2)`` (full-resolution px) keeps the factor as the local refinement
-    it is: near 1 once the two factors agree, 1/2 at the basin's edge, vanishing beyond. Constant in the step
+    ``FM_BASIN_PX``). Where the flow is further off than that, the features' gradient points into an
+    arbitrary neighbouring basin, and an early, consistent pull there can drag a frame off (a pose lost
+    while the flow is still converging). Two factors, each ``1 / (1 + (m / basin)^2)`` (full-resolution px):
+    - the point's own misfit: the network still moves this correspondence;
+    - the median misfit of the edge's valid points: the edge as a whole has not converged. A pose error
+      moves every point of an edge, but the network's revision can be small at points where it is wrong
+      (a point it is stuck on), which the point factor alone lets through.
+    Near 1 once the two factors agree, 1/2 at the basin's edge, vanishing beyond. Constant in the step
     (detached), like the weights of IRLS.
 
     Args:
-        target, coords: (E,h,w,2) grid coordinates; basin_px: the basin radius (> 0), full-resolution px.
+        target, coords: (E,h,w,2) grid coordinates; valid: (E,h,w) projection validity (> 0: valid);
+        basin_px: the basin radius (> 0), full-resolution px.
     Returns:
         (E,h,w) gate in (0, 1].
     """
-    e2 = ((target.detach() - coords.detach()) * GRID_STRIDE).square().sum(-1)
-    return 1.0 / (1.0 + e2 / basin_px ** 2)
+    m = ((target.detach() - coords.detach()) * GRID_STRIDE).norm(dim=-1)
+    E = m.shape[0]
+    used = torch.where(valid.detach() > 0, m, torch.full_like(m, float("nan"))).reshape(E, -1)
+    edge = torch.nan_to_num(torch.nanquantile(used, 0.5, dim=1), nan=0.0)  # no valid point: nothing to gate
+    return 1.0 / ((1.0 + (m / basin_px) ** 2) * (1.0 + (edge / basin_px) ** 2)[:, None, None])
 
 
 def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fweight=None,
@@ -194,7 +201,7 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
         res = fi - fj
         wf = s.fm_scale * fweight * valid * inside
         if s.fm_gate_px > 0 and target is not None:
-            wf = wf * fm_gate(target, coords, s.fm_gate_px)
+            wf = wf * fm_gate(target, coords, valid, s.fm_gate_px)
         rs.append(res)
         Ws.append(wf[..., None].expand(E, h, w, C))
         Jis.append(grad @ Ji), Jjs.append(grad @ Jj)

@@ -1,7 +1,8 @@
 """Per-iteration trace of one held-out synthetic clip: where a feature-metric variant loses a pose.
 
-For each feature-metric mode given, runs the network + DBA mirror on held-out clip ``--clip`` (seed
-``HELD_OUT_SEED_START + clip``, the k-th clip of ``bench_ablation.py``, visual-only, first two poses fixed) and
+For each feature-metric mode given, runs the network + DBA mirror on clip ``--clip`` (seed
+``HELD_OUT_SEED_START + clip``, the k-th clip of ``bench_ablation.py``, or from ``VALIDATION_SEED_START`` with
+``--split validation``; visual-only, first two poses fixed) and
 records after every iteration: the free frames' pose error (m), the induced flow EPE and the network
 targets' EPE (full-resolution px), mean w^f and w^r; after the last iteration, each edge's flow EPE and
 mean w^f. Writes JSON.
@@ -22,7 +23,7 @@ from frontend.clip_solver import FM_MODES, run_clip
 from frontend.dba import FM_BASIN_PX, DbaSettings
 from frontend.evaluate_clips import settings_for_checkpoint
 from frontend.net.model import ENCODER_STRIDE
-from frontend.train.data import HELD_OUT_SEED_START, synthetic_clip
+from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START, synthetic_clip
 from frontend.train.losses import flow_epe, free_pose_translation_error
 from frontend.train.trainer import load_model
 
@@ -52,7 +53,9 @@ def trace(model, c, fm_mode: str, fm_gate_px: float, n_fixed: int, iters: int) -
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", required=True)
-    ap.add_argument("--clip", type=int, required=True, help="held-out clip index (seed offset)")
+    ap.add_argument("--clip", type=int, required=True, help="clip index (seed offset)")
+    ap.add_argument("--split", choices=["held-out", "validation"], default="held-out",
+                    help="seeds from HELD_OUT_SEED_START (bench_ablation's clips) or VALIDATION_SEED_START")
     ap.add_argument("--fm", default="off,learned", help=f"comma-separated modes from {FM_MODES}")
     ap.add_argument("--fm-gate-px", type=float, default=FM_BASIN_PX, help="0 turns the gate off")
     ap.add_argument("--iters", type=int, default=15)
@@ -65,12 +68,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     model, ck = load_model(args.weights)
     s = settings_for_checkpoint(ck)
-    c = synthetic_clip(HELD_OUT_SEED_START + args.clip, s.width, s.height, s.frames, s.edge_radius, s.n_fixed, False)
+    seed = (HELD_OUT_SEED_START if args.split == "held-out" else VALIDATION_SEED_START) + args.clip
+    c = synthetic_clip(seed, s.width, s.height, s.frames, s.edge_radius, s.n_fixed, False)
     runs = []
     for m in modes:
         runs.append(trace(model, c, m, args.fm_gate_px, s.n_fixed, args.iters))
         print(f"{m}: pose {runs[-1]['pose_err'][-1]:.3f} m, flow {runs[-1]['flow_epe'][-1]:.2f} px", flush=True)
-    out = {"weights": args.weights, "clip": args.clip, "seed": HELD_OUT_SEED_START + args.clip,
+    out = {"weights": args.weights, "clip": args.clip, "split": args.split, "seed": seed,
            "resolution": [s.width, s.height], "runs": runs}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))

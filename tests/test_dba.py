@@ -175,23 +175,26 @@ def _smooth_features(n, h, w):
 
 
 def test_feature_metric_gate_follows_reprojection_misfit():
-    """The feature-metric rows' weight is w^f times 1/(1 + (misfit/basin)^2) of the re-projection misfit
-    (full-resolution px): 1 where target and projection agree, 1/2 at the basin's edge; re-projection rows
-    are untouched."""
+    """The feature-metric rows' weight is w^f times 1/(1 + (m/basin)^2) of the point's re-projection misfit m
+    (full-resolution px) times the same of the edge's median misfit; re-projection rows are untouched."""
     G, disps, intr, ii, jj, g = _problem(seed=6)
     feats = _smooth_features(4, 6, 8)
-    coords, _ = projective_transform(G, disps, intr, ii, jj)
+    coords, valid = projective_transform(G, disps, intr, ii, jj)
     fweight = 0.2 + torch.rand(coords.shape[:-1], generator=g)
-    misfit_px = torch.where(torch.rand(coords.shape[:-1], generator=g) < 0.5, 0.0, FM_BASIN_PX)
-    target = coords + torch.stack([misfit_px, torch.zeros_like(misfit_px)], -1) / GRID_STRIDE
-    weight = torch.ones_like(target)
-    _, W_gate, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings())
-    _, W_free, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings(fm_gate_px=0))
-    assert torch.equal(W_gate[..., :2], W_free[..., :2])
-    expected = torch.where(misfit_px > 0, 0.5, 1.0).reshape(len(ii), -1, 1)
-    used = W_free[..., 2:] > 0
-    assert used.any()
-    assert torch.allclose(W_gate[..., 2:][used], (W_free[..., 2:] * expected)[used], atol=1e-12)
+    weight = torch.ones_like(coords)
+    # a third of the points one basin off: the edges' median misfit is 0, so the point factor alone acts
+    few = torch.rand(coords.shape[:-1], generator=g) < 1 / 3
+    # then every point one basin off: point and edge factors 1/2 each
+    for misfit_px, expected in ((torch.where(few, FM_BASIN_PX, 0.0), torch.where(few, 0.5, 1.0)),
+                                (torch.full(coords.shape[:-1], FM_BASIN_PX), torch.full(coords.shape[:-1], 0.25))):
+        target = coords + torch.stack([misfit_px, torch.zeros_like(misfit_px)], -1) / GRID_STRIDE
+        _, W_gate, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings())
+        _, W_free, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings(fm_gate_px=0))
+        assert torch.equal(W_gate[..., :2], W_free[..., :2])
+        used = W_free[..., 2:] > 0
+        assert used.any()
+        assert torch.allclose(W_gate[..., 2:][used], (W_free[..., 2:] * expected.reshape(len(ii), -1, 1))[used],
+                              atol=1e-12)
 
 
 def test_feature_metric_gate_keeps_unconverged_flow_from_following_features():

@@ -14,6 +14,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from backend.dense_factor import DenseVisualFactor, camera_tangent_map
 from backend.dense_visual import FM_BASIN_PX as BACKEND_FM_BASIN_PX
+from backend.dense_visual import fm_gate as backend_fm_gate
 from backend.dense_visual import EdgeData, bilinear, project, reduce_source
 from dvi_common.data.types import EUROC_IMU_NOISE as N
 from dvi_common.geometry import make_T
@@ -152,12 +153,16 @@ def _gn_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.V
 
 
 def test_feature_metric_gate_constants_agree_and_gate_is_active():
-    """Both sides gate with the same basin, and on the parity problem the gate really changes the weights."""
+    """Both sides gate alike (same basin, same values per edge), and on the parity problem the gate really
+    changes the weights."""
     assert BACKEND_FM_BASIN_PX == FM_BASIN_PX
     G, disps, intr, ii, jj, tgt, *_ = _problem(seed=5, n=5)
-    coords, _ = projective_transform(_t(G), _t(disps), _t(intr), _t(ii).long(), _t(jj).long())
-    g = fm_gate(_t(tgt), coords, FM_BASIN_PX)
-    assert float(g.min()) < 0.8 and float(g.max()) > 0.95
+    coords, valid = projective_transform(_t(G), _t(disps), _t(intr), _t(ii).long(), _t(jj).long())
+    g = fm_gate(_t(tgt), coords, valid, FM_BASIN_PX)
+    for e in range(len(ii)):  # the backend's gate of each edge is the mirror's
+        g_np = backend_fm_gate(tgt[e], coords[e].numpy(), valid[e].numpy(), BACKEND_FM_BASIN_PX)
+        assert np.allclose(g_np, g[e].numpy(), atol=1e-12)
+    assert float(g.min()) < 0.8 and float(g.max()) - float(g.min()) > 0.2
 
 
 @pytest.mark.parametrize("fm_gate_px", [0.0, FM_BASIN_PX])
