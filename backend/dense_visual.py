@@ -161,11 +161,16 @@ class ReducedSystem:
 
 def fm_gate(target: np.ndarray, coords: np.ndarray, valid: np.ndarray, basin_px: float) -> np.ndarray:
     """(h,w) feature-metric gate of one edge from the re-projection misfit ``m = |target - coords|``
-    (full-resolution px): ``1 / (1 + (m / basin)^2)`` for the point times the same of the median misfit over
-    the edge's valid points (as ``frontend.dba.fm_gate``). target, coords: (h,w,2) grid px; valid: (h,w)."""
+    (full-resolution px): Tukey's biweight ``(1 - (m / basin)^2)^2`` (0 from the basin on) of the point's
+    misfit times the same of the median misfit over the edge's valid points (as ``frontend.dba.fm_gate``).
+    target, coords: (h,w,2) grid px; valid: (h,w)."""
     m = np.linalg.norm((target - coords) * GRID_STRIDE, axis=-1)
     edge = float(np.median(m[valid > 0])) if (valid > 0).any() else 0.0
-    return 1.0 / ((1.0 + (m / basin_px) ** 2) * (1.0 + (edge / basin_px) ** 2))
+
+    def biweight(x):
+        return np.clip(1.0 - (x / basin_px) ** 2, 0.0, None) ** 2
+
+    return biweight(m) * biweight(edge)
 
 
 def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, intr: np.ndarray,

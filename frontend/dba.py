@@ -138,6 +138,11 @@ def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
     return AppearanceMaps(torch.cat([feats, gx, gy], 1))
 
 
+def basin_weight(m: torch.Tensor, basin_px: float) -> torch.Tensor:
+    """Tukey's biweight ``(1 - (m / basin)^2)^2`` of misfits ``m`` (full-resolution px), 0 from ``basin`` on."""
+    return (1.0 - (m / basin_px) ** 2).clamp(min=0.0) ** 2
+
+
 def fm_gate(target: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor, basin_px: float) -> torch.Tensor:
     """Per-point weight of the feature-metric factor from the re-projection misfit ``m = |target - coords|``.
 
@@ -145,25 +150,28 @@ def fm_gate(target: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor, bas
     within the basin its features were trained for (the feature loss shifts correspondences by up to
     ``FM_BASIN_PX``). Where the flow is further off than that, the features' gradient points into an
     arbitrary neighbouring basin, and an early, consistent pull there can drag a frame off (a pose lost
-    while the flow is still converging). Two factors, each ``1 / (1 + (m / basin)^2)`` (full-resolution px):
+    while the flow is still converging). Two factors, each Tukey's biweight of a misfit
+    (:func:`basin_weight`: 1 at 0, 0.56 at half the basin, exactly 0 from the basin on):
     - the point's own misfit: the network still moves this correspondence;
     - the median misfit of the edge's valid points: the edge as a whole has not converged. A pose error
       moves every point of an edge, but the network's revision can be small at points where it is wrong
       (a point it is stuck on), which the point factor alone lets through.
-    Near 1 once the two factors agree, 1/2 at the basin's edge, vanishing beyond. Constant in the step
-    (detached), like the weights of IRLS.
+    The support is compact because a heavy tail is not harmless: at the second iteration the network's
+    re-projection confidence is still low, and with the Cauchy weight used before (0.2 at twice the basin)
+    the feature-metric rows of a held-out clip carried as much pose information as its re-projection rows,
+    enough to hold the clip in a wrong-scale minimum. Constant in the step (detached), like the weights of IRLS.
 
     Args:
         target, coords: (E,h,w,2) grid coordinates; valid: (E,h,w) projection validity (> 0: valid);
         basin_px: the basin radius (> 0), full-resolution px.
     Returns:
-        (E,h,w) gate in (0, 1].
+        (E,h,w) gate in [0, 1].
     """
     m = ((target.detach() - coords.detach()) * GRID_STRIDE).norm(dim=-1)
     E = m.shape[0]
     used = torch.where(valid.detach() > 0, m, torch.full_like(m, float("nan"))).reshape(E, -1)
     edge = torch.nan_to_num(torch.nanquantile(used, 0.5, dim=1), nan=0.0)  # no valid point: nothing to gate
-    return 1.0 / ((1.0 + (m / basin_px) ** 2) * (1.0 + (edge / basin_px) ** 2)[:, None, None])
+    return basin_weight(m, basin_px) * basin_weight(edge, basin_px)[:, None, None]
 
 
 def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fweight=None,

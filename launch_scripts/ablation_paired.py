@@ -2,8 +2,9 @@
 
 Reads one or more ``bench_ablation.py`` JSON files (each row keeps its ``per_clip`` errors on the same
 held-out clips) and prints, for each comparison ``row - reference``, the mean difference with its standard
-error and the number of clips where the row is better, for the final pose error (m) and the final flow EPE
-(px). Rows are named ``file:fm_mode/imu_mode``; the last file given wins for a name that occurs twice
+error, the number of clips where the row is better and the two-sided p-value of Wilcoxon's signed-rank test
+(the per-clip differences are heavy-tailed: one lost clip can move the mean by more than its standard
+error), for the final pose error (m) and the final flow EPE (px). Rows are named ``file:fm_mode/imu_mode``; the last file given wins for a name that occurs twice
 unless the file prefix is used.
 
     python launch_scripts/ablation_paired.py logs/ablation_320e_gate.json \
@@ -17,6 +18,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 METRICS = (("pose_err_final", "m", 4), ("flow_epe_final", "px", 2))
 
@@ -33,8 +35,8 @@ def load_rows(paths: list[str]) -> dict[str, dict]:
 
 
 def paired(row: dict, ref: dict, metric: str) -> dict | None:
-    """Mean and standard error of ``row - ref`` over the clips, and how many clips ``row`` is lower on;
-    None when either row lacks the metric."""
+    """Mean and standard error of ``row - ref`` over the clips, how many clips ``row`` is lower on and the
+    signed-rank p-value (1 when every difference is 0); None when either row lacks the metric."""
     a = [c.get(metric) for c in row["per_clip"]]
     b = [c.get(metric) for c in ref["per_clip"]]
     if len(a) != len(b):
@@ -42,8 +44,9 @@ def paired(row: dict, ref: dict, metric: str) -> dict | None:
     if None in a or None in b:
         return None
     d = np.asarray(a, float) - np.asarray(b, float)
+    p = float(stats.wilcoxon(d).pvalue) if np.any(d != 0) else 1.0
     return {"mean": float(d.mean()), "sem": float(d.std(ddof=1) / np.sqrt(len(d))),
-            "better": int((d < 0).sum()), "clips": len(d)}
+            "better": int((d < 0).sum()), "clips": len(d), "p": p}
 
 
 def main() -> None:
@@ -62,7 +65,7 @@ def main() -> None:
             st = paired(rows[name], rows[ref], metric)
             if st is not None:
                 parts.append(f"{metric} {st['mean']:+.{digits}f} +- {st['sem']:.{digits}f} {unit}, "
-                             f"better on {st['better']}/{st['clips']}")
+                             f"better on {st['better']}/{st['clips']}, signed-rank p {st['p']:.2g}")
         print(f"{name} - {ref}: " + "; ".join(parts))
 
 

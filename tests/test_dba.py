@@ -175,18 +175,24 @@ def _smooth_features(n, h, w):
 
 
 def test_feature_metric_gate_follows_reprojection_misfit():
-    """The feature-metric rows' weight is w^f times 1/(1 + (m/basin)^2) of the point's re-projection misfit m
-    (full-resolution px) times the same of the edge's median misfit; re-projection rows are untouched."""
+    """The feature-metric rows' weight is w^f times the biweight (1 - (m/basin)^2)^2 of the point's
+    re-projection misfit m (full-resolution px) times the same of the edge's median misfit, zero from the
+    basin on; re-projection rows are untouched."""
     G, disps, intr, ii, jj, g = _problem(seed=6)
     feats = _smooth_features(4, 6, 8)
     coords, valid = projective_transform(G, disps, intr, ii, jj)
     fweight = 0.2 + torch.rand(coords.shape[:-1], generator=g)
     weight = torch.ones_like(coords)
-    # a third of the points one basin off: the edges' median misfit is 0, so the point factor alone acts
-    few = torch.rand(coords.shape[:-1], generator=g) < 1 / 3
-    # then every point one basin off: point and edge factors 1/2 each
-    for misfit_px, expected in ((torch.where(few, FM_BASIN_PX, 0.0), torch.where(few, 0.5, 1.0)),
-                                (torch.full(coords.shape[:-1], FM_BASIN_PX), torch.full(coords.shape[:-1], 0.25))):
+    # a quarter of each edge's points half a basin off, an eighth a whole basin off: the edges' median
+    # misfit is 0, so the point factor alone acts (9/16 at half the basin, 0 at the basin)
+    E, h, w = coords.shape[:3]
+    k = torch.arange(h * w).reshape(1, h, w).expand(E, h, w) % 8
+    half, whole = k < 2, k == 2
+    point_only = (torch.where(half, FM_BASIN_PX / 2, torch.where(whole, FM_BASIN_PX, 0.0)),
+                  torch.where(half, 9 / 16, torch.where(whole, 0.0, 1.0)))
+    # then every point half a basin off: point and edge factors 9/16 each
+    everywhere = (torch.full(coords.shape[:-1], FM_BASIN_PX / 2), torch.full(coords.shape[:-1], (9 / 16) ** 2))
+    for misfit_px, expected in (point_only, everywhere):
         target = coords + torch.stack([misfit_px, torch.zeros_like(misfit_px)], -1) / GRID_STRIDE
         _, W_gate, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings())
         _, W_free, *_ = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, DbaSettings(fm_gate_px=0))
@@ -198,8 +204,8 @@ def test_feature_metric_gate_follows_reprojection_misfit():
 
 
 def test_feature_metric_gate_keeps_unconverged_flow_from_following_features():
-    """Targets far outside the basin (every point 40 px off): the gated feature-metric factor hardly moves the
-    step away from the re-projection-only one, while the ungated factor does."""
+    """Targets outside the basin (every point 40 px off): the gated feature-metric factor leaves the step the
+    re-projection-only one, while the ungated factor moves it."""
     G, disps, intr, ii, jj, g = _problem(seed=7)
     feats = _smooth_features(4, 6, 8)
     coords, _ = projective_transform(G, disps, intr, ii, jj)
@@ -212,4 +218,4 @@ def test_feature_metric_gate_keeps_unconverged_flow_from_following_features():
     G_free, _ = dba_step(G, disps, intr, ii, jj, 1, target, weight, feats, fweight, replace(s, fm_gate_px=0))
     d_gate = float((G_gate - G_rep).abs().max())
     d_free = float((G_free - G_rep).abs().max())
-    assert d_free > 1e-3 and d_gate < 0.05 * d_free
+    assert d_free > 1e-3 and d_gate < 1e-12

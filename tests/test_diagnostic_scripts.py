@@ -28,9 +28,12 @@ def test_paired_differences_mean_error_and_count(tmp_path):
     f.write_text(json.dumps({"rows": [ref, new]}))
     out = _run(str(f), "--pair", "learned/off=off/off")
     assert out.returncode == 0, out.stderr
-    # pose differences -0.02, +0.01, -0.04, 0: mean -0.0125, sample std 0.0221, sem 0.0111; lower on 2 of 4
-    assert "pose_err_final -0.0125 +- 0.0111 m, better on 2/4" in out.stdout
+    # pose differences -0.02, +0.01, -0.04, 0: mean -0.0125, sample std 0.0221, sem 0.0111; lower on 2 of 4;
+    # signed ranks without the zero: +1 against 2 + 3, so W = 1 of n = 3, exact two-sided p = 2 * 2/8
+    assert "pose_err_final -0.0125 +- 0.0111 m, better on 2/4, signed-rank p 0.5;" in out.stdout
     assert "flow_epe_final -0.50 +- 0.35 px, better on 3/4" in out.stdout
+    same = _run(str(f), "--pair", "off/off=off/off")
+    assert "pose_err_final +0.0000 +- 0.0000 m, better on 0/4, signed-rank p 1" in same.stdout
 
 
 def test_rows_from_two_files_and_bad_input(tmp_path):
