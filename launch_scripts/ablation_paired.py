@@ -4,8 +4,9 @@ Reads one or more ``bench_ablation.py`` JSON files (each row keeps its ``per_cli
 held-out clips) and prints, for each comparison ``row - reference``, the mean difference with its standard
 error, the number of clips where the row is better and the two-sided p-value of Wilcoxon's signed-rank test
 (the per-clip differences are heavy-tailed: one lost clip can move the mean by more than its standard
-error), for the final pose error (m) and the final flow EPE (px). Rows are named ``file:fm_mode/imu_mode``; the last file given wins for a name that occurs twice
-unless the file prefix is used.
+error), for the final pose error (m) and the final flow EPE (px). Rows are named
+``file:fm_mode/imu_mode``; the last file given wins for a name that occurs twice unless the file prefix is
+used.
 
     python launch_scripts/ablation_paired.py logs/ablation_320e_gate.json \
         --pair learned/off=off/off --pair learned/learned=off/learned
