@@ -413,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--motion", choices=["slow", "fast"], default="slow")
     d.add_argument("--system", choices=["classic", "dvi"], default="classic")
     d.add_argument("--weights", default=None,
-                   help="dvi: network checkpoint (e.g. checkpoints/stage3/last.pt, every head trained)")
+                   help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320h/last.pt)")
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")

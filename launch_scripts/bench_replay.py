@@ -6,7 +6,7 @@ mono + IMU and classic stereo + IMU (iSAM2 and LM windows each) and, unless ``--
 (mono + IMU, LM windows), all in sequential mode. Writes one JSON (default logs/replay.json) with every
 run's metrics and prints a Markdown table.
 
-Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage3/last.pt] [--duration S]
+Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage2_320h/last.pt] [--duration S]
        [--seed 0] [--no-dvi | --no-classic] [--keep-others] [--out logs/replay.json] [--work out/bench_replay]
 """
 
@@ -25,7 +25,8 @@ from dvi_slam.bench import markdown_table, run_cli_json
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT_RECORDING = SHARED / "euroc_MH_03_imu_gt"
 DEFAULT_CAMERA_YAML = SHARED / "euroc_V1_01_excerpt" / "mav0" / "cam0" / "sensor.yaml"
-RUN_TIMEOUT_S = 7200.0  # the learned system runs several times slower than real time on 2 cores
+# The learned system runs 30-80x slower than real time on 2 cores: the 131 s MH_03 flight takes about two hours.
+RUN_TIMEOUT_S = 6 * 3600.0
 
 
 def _rendered(ds: Path) -> bool:
