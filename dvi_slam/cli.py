@@ -16,7 +16,7 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 
-from .processes import INFERENCE_PRECISIONS
+from .processes import INFERENCE_PRECISIONS, nonnegative_float
 from .resolution import parse_resolution
 
 EXIT_BAD_INPUT = 2
@@ -288,7 +288,8 @@ def _run_dvi(args: argparse.Namespace) -> int:
     opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
-                     global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=precision)
+                     global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=precision,
+                     keyframe_flow=args.keyframe_flow)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
@@ -296,7 +297,8 @@ def _run_dvi(args: argparse.Namespace) -> int:
             timing = run_dvi_sequential(seq, out, args.weights, window=args.window, iterations=args.iterations,
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
                                         global_iterations=args.global_iterations, solver=args.solver,
-                                        zero_motion=args.zero_motion, precision=precision)
+                                        zero_motion=args.zero_motion, precision=precision,
+                                        keyframe_flow=args.keyframe_flow)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -327,6 +329,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         argv += ["--weights", args.weights] if args.weights else []
         argv += ["--resolution", resolution_text(args.resolution)] if args.resolution else []
         argv += ["--precision", args.precision]
+        argv += ["--keyframe-flow", str(args.keyframe_flow)] if args.keyframe_flow is not None else []
     else:
         sensors = args.sensors or "stereo-imu"
         argv = ["--system", "classic", "--resolution", "376x240", "--out", str(out / f"run_{sensors}_{args.solver}")]
@@ -386,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dvi: the network's layers in float32 (default) or under bfloat16 autocast (bf16, as the "
                         "shipped weights were trained; auto: bf16 where the CPU has native kernels)")
     r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
+    r.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
+                   help="dvi: motion-filter threshold, the mean flow to the last keyframe in 1/8-grid pixels "
+                        "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
                         "(temporal + spatial edges, batch LM); writes global.tum")
@@ -421,6 +427,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dvi: WxH the network runs at (default: twice its training size)")
     d.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
                    help="dvi: the network's layers in float32 or under bfloat16 autocast (see run --precision)")
+    d.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
+                   help="dvi: motion-filter threshold in 1/8-grid pixels (see run --keyframe-flow)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

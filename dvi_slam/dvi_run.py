@@ -102,7 +102,7 @@ GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
                        global_iterations: int = 0, solver: str = "lm", zero_motion: bool = True,
-                       precision: str = "fp32") -> dict:
+                       precision: str = "fp32", keyframe_flow: float | None = None) -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -117,8 +117,9 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir, precision)
     cam = seq.camera
-    fe = DviFrontend(model, cam, DviFrontendConfig(iterations=iterations, global_iterations=global_iterations),
-                     right_camera=right)
+    fcfg = DviFrontendConfig(iterations=iterations, global_iterations=global_iterations,
+                             **({} if keyframe_flow is None else {"keyframe_flow": keyframe_flow}))
+    fe = DviFrontend(model, cam, fcfg, right_camera=right)
     rate = imu_rate_hz(seq) if inertial else None
     be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window, zero_motion),
                          right_camera=right, solver=solver)

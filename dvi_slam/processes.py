@@ -31,6 +31,17 @@ INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
 where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_network`."""
 
 
+def nonnegative_float(s: str) -> float:
+    """A finite number >= 0: an argparse ``type`` (usage error otherwise), e.g. ``--keyframe-flow``."""
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number (got {s!r})") from None
+    if not (v >= 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0 (got {s})")
+    return v
+
+
 def common_parser(prog: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog)
     p.add_argument("dataset", help="dataset folder (EuRoC ASL, TartanAir, TUM RGB-D)")
@@ -145,6 +156,8 @@ def main_frontend(argv=None) -> int:
                        help="dvi: the network's layers in float32 or under bfloat16 autocast")
         p.add_argument("--global-iterations", type=int, default=0,
                        help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
+        p.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
+                       help="dvi: motion-filter threshold in 1/8-grid pixels (default: the frontend's)")
 
     def run(args, seq, transport):
         if args.system == "dvi":
@@ -155,7 +168,8 @@ def main_frontend(argv=None) -> int:
 
             _check_sensors(args, DVI_SENSORS)
             model, _ = load_network(args.weights, args.onnx, args.precision)
-            fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations)
+            fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations,
+                                     **({} if args.keyframe_flow is None else {"keyframe_flow": args.keyframe_flow}))
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_frontend(transport, model, seq.camera, fcfg, idle_timeout_s=args.idle_timeout,
                                     use_depth=args.sensors.startswith("rgbd"), right_camera=right)

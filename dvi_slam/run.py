@@ -63,6 +63,7 @@ class RunOptions:
     global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
     zero_motion: bool = True  # backend: zero-motion updates while the body stands still
     precision: str = "fp32"  # dvi: the network's layers, fp32 | bf16 (dvi_slam.dvi_run.resolve_precision)
+    keyframe_flow: float | None = None  # dvi: motion-filter threshold (grid px); None: the frontend's default
 
 
 def classic_config(zero_motion: bool = True):
@@ -105,6 +106,8 @@ def process_argv(dataset: str, out: Path, opt: RunOptions, ns: str, ep: dict[str
         + (["--weights", opt.weights] if opt.weights else [])
         + (["--onnx", opt.onnx] if opt.onnx else [])
         + (["--precision", opt.precision] if opt.system == "dvi" else [])
+        + (["--keyframe-flow", str(opt.keyframe_flow)] if opt.system == "dvi" and opt.keyframe_flow is not None
+           else [])
         + (["--global-iterations", str(opt.global_iterations)] if opt.global_iterations else []),
         "player": base + ["--listen", ep["player"], "--connect", ep["backend"], "--connect", ep["frontend"],
                           "--realtime", str(opt.realtime), "--system", opt.system]
@@ -225,6 +228,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
                "resolution": resolution_text(opt.resolution),
                **({"precision": opt.precision} if opt.system == "dvi" else {}),
+               **({"keyframe_flow": opt.keyframe_flow} if opt.keyframe_flow is not None else {}),
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
                "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),

@@ -8,7 +8,7 @@ The classic system runs at 376x240 (its pixel thresholds are tuned there), the l
 same for both.
 
 Usage: python launch_scripts/bench_compare.py --weights checkpoints/stage2_320h/last.pt [--duration 30]
-       [--seed 0] [--out logs/compare.json] [--work out/bench_compare] [--processes]
+       [--seed 0] [--out logs/compare.json] [--work out/bench_compare] [--processes] [--keyframe-flow PX]
 """
 
 from __future__ import annotations
@@ -25,11 +25,14 @@ from dvi_slam.bench import markdown_table, run_cli_json
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
 
-def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: bool) -> dict:
+def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: bool,
+         keyframe_flow: float | None = None) -> dict:
     cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
            "--json"]
     if system == "dvi" and weights:
         cmd += ["--weights", weights]
+    if system == "dvi" and keyframe_flow is not None:
+        cmd += ["--keyframe-flow", str(keyframe_flow)]
     if not processes:
         cmd.append("--sequential")
     return run_cli_json(cmd)
@@ -43,6 +46,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="out/bench_compare")
     ap.add_argument("--processes", action="store_true", help="three processes over zenoh instead of one")
+    ap.add_argument("--keyframe-flow", type=float, default=None,
+                    help="the learned system's motion-filter threshold, grid px (default: the frontend's)")
     args = ap.parse_args()
     work = Path(args.work)
     datasets = []
@@ -58,7 +63,7 @@ def main() -> None:
     for name, ds in datasets:
         for system in ("classic", "dvi"):
             tag = name.replace(" ", "_")
-            m = _run(ds, work / f"run_{tag}_{system}", system, args.weights, args.processes)
+            m = _run(ds, work / f"run_{tag}_{system}", system, args.weights, args.processes, args.keyframe_flow)
             rows.append({**m, "dataset": name, "system": system})
             print(json.dumps(rows[-1]), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -8,6 +8,7 @@ run's metrics and prints a Markdown table.
 
 Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage2_320h/last.pt] [--duration S]
        [--seed 0] [--no-dvi | --no-classic] [--keep-others] [--out logs/replay.json] [--work out/bench_replay]
+       [--keyframe-flow PX]
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ def main() -> None:
                          "(e.g. re-run the classic rows only)")
     ap.add_argument("--out", default="logs/replay.json")
     ap.add_argument("--work", default="out/bench_replay")
+    ap.add_argument("--keyframe-flow", type=float, default=None,
+                    help="the learned system's motion-filter threshold, grid px (default: the frontend's)")
     args = ap.parse_args()
     name = Path(args.recording).name
     ds = Path(args.work) / (f"{name}_room{args.seed}" + (f"_{args.duration:g}s" if args.duration else ""))
@@ -71,6 +74,8 @@ def main() -> None:
                str(Path(args.work) / f"run_{ds.name}_{system}_{sensors}_{solver}"), "--json"]
         if system == "dvi" and args.weights:
             cmd += ["--weights", args.weights]
+        if system == "dvi" and args.keyframe_flow is not None:
+            cmd += ["--keyframe-flow", str(args.keyframe_flow)]
         m = run_cli_json(cmd, timeout_s=RUN_TIMEOUT_S)
         rows.append({**m, "dataset": f"{name} replay, room {args.seed}", "system": system, "sensors": sensors,
                      "solver": solver})

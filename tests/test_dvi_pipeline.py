@@ -294,3 +294,22 @@ def test_precision_reaches_the_frontend_process(tmp_path):
     r = subprocess.run([sys.executable, "-c", "import sys; from dvi_slam.processes import main_frontend; "
                         "sys.exit(main_frontend(sys.argv[1:]))", *bad], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
+
+
+def test_keyframe_flow_reaches_the_frontend_process(tmp_path):
+    """``run --keyframe-flow`` in process mode: left out of the frontend's argv by default, carried when set,
+    and a negative threshold is a usage error of the frontend's parser (exit 2 before any dataset is read)."""
+    from dvi_slam.run import RunOptions, process_argv
+
+    ep = {name: f"tcp/127.0.0.1:{port}" for name, port in (("backend", 1), ("frontend", 2), ("player", 3))}
+    default = process_argv(str(tmp_path / "missing"), tmp_path / "out", RunOptions(system="dvi"), "ns", ep)
+    assert "--keyframe-flow" not in default["frontend"]
+    opt = RunOptions(system="dvi", sensors="mono-imu", keyframe_flow=2.5)
+    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", ep)["frontend"]
+    assert float(argv[argv.index("--keyframe-flow") + 1]) == 2.5
+    code = "import sys; from dvi_slam.processes import main_frontend; sys.exit(main_frontend(sys.argv[1:]))"
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "not a folder" in r.stderr, r.stderr
+    bad = argv[:argv.index("--keyframe-flow") + 1] + ["-1"] + argv[argv.index("--keyframe-flow") + 2:]
+    r = subprocess.run([sys.executable, "-c", code, *bad], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "finite number >= 0" in r.stderr, r.stderr
