@@ -96,6 +96,15 @@ def backend_config(window: int = 8, zero_motion: bool = True):
                           first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
 
 
+def frontend_config(iterations: int = 4, global_iterations: int = 0, keyframe_flow: float | None = None):
+    """The learned frontend's settings of a run (sequential and processes alike); ``keyframe_flow`` None keeps
+    the frontend's own motion-filter threshold."""
+    from frontend.dvi_frontend import DviFrontendConfig
+
+    optional = {} if keyframe_flow is None else {"keyframe_flow": keyframe_flow}
+    return DviFrontendConfig(iterations=iterations, global_iterations=global_iterations, **optional)
+
+
 GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 
 
@@ -109,7 +118,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
     from dvi_common.pipeline.player import imu_index_after
     from dvi_common.transport import codec
-    from frontend.dvi_frontend import DviFrontend, DviFrontendConfig, DviFrontendSession
+    from frontend.dvi_frontend import DviFrontend, DviFrontendSession
 
     inertial, rgbd, stereo = sensors.endswith("imu"), sensors.startswith("rgbd"), sensors.startswith("stereo")
     check_sensors(seq, sensors, seq.name)
@@ -117,9 +126,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     out.mkdir(parents=True, exist_ok=True)
     model, _ = load_network(weights, onnx_dir, precision)
     cam = seq.camera
-    fcfg = DviFrontendConfig(iterations=iterations, global_iterations=global_iterations,
-                             **({} if keyframe_flow is None else {"keyframe_flow": keyframe_flow}))
-    fe = DviFrontend(model, cam, fcfg, right_camera=right)
+    fe = DviFrontend(model, cam, frontend_config(iterations, global_iterations, keyframe_flow), right_camera=right)
     rate = imu_rate_hz(seq) if inertial else None
     be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window, zero_motion),
                          right_camera=right, solver=solver)

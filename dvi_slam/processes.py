@@ -161,15 +161,13 @@ def main_frontend(argv=None) -> int:
 
     def run(args, seq, transport):
         if args.system == "dvi":
-            from frontend.dvi_frontend import DviFrontendConfig
             from frontend.dvi_node import run_dvi_frontend
 
-            from .dvi_run import load_network
+            from .dvi_run import frontend_config, load_network
 
             _check_sensors(args, DVI_SENSORS)
             model, _ = load_network(args.weights, args.onnx, args.precision)
-            fcfg = DviFrontendConfig(iterations=args.iterations, global_iterations=args.global_iterations,
-                                     **({} if args.keyframe_flow is None else {"keyframe_flow": args.keyframe_flow}))
+            fcfg = frontend_config(args.iterations, args.global_iterations, args.keyframe_flow)
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_frontend(transport, model, seq.camera, fcfg, idle_timeout_s=args.idle_timeout,
                                     use_depth=args.sensors.startswith("rgbd"), right_camera=right)

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
+from dvi_slam.processes import nonnegative_float
 
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
@@ -46,7 +47,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", default="out/bench_compare")
     ap.add_argument("--processes", action="store_true", help="three processes over zenoh instead of one")
-    ap.add_argument("--keyframe-flow", type=float, default=None,
+    ap.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                     help="the learned system's motion-filter threshold, grid px (default: the frontend's)")
     args = ap.parse_args()
     work = Path(args.work)

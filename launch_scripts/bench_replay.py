@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
+from dvi_slam.processes import nonnegative_float
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT_RECORDING = SHARED / "euroc_MH_03_imu_gt"
@@ -53,7 +54,7 @@ def main() -> None:
                          "(e.g. re-run the classic rows only)")
     ap.add_argument("--out", default="logs/replay.json")
     ap.add_argument("--work", default="out/bench_replay")
-    ap.add_argument("--keyframe-flow", type=float, default=None,
+    ap.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                     help="the learned system's motion-filter threshold, grid px (default: the frontend's)")
     args = ap.parse_args()
     name = Path(args.recording).name

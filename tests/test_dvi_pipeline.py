@@ -278,21 +278,27 @@ def test_bf16_network_gives_float32_outputs_close_to_float32(sequence, tmp_path)
         load_network(str(weights), precision="fp16")
 
 
+_ENDPOINTS = {name: f"tcp/127.0.0.1:{port}" for name, port in (("backend", 1), ("frontend", 2), ("player", 3))}
+
+
+def _frontend_process(argv: list[str]) -> subprocess.CompletedProcess:
+    """The frontend process's entry point run on ``argv`` in a child interpreter."""
+    code = "import sys; from dvi_slam.processes import main_frontend; sys.exit(main_frontend(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+
+
 def test_precision_reaches_the_frontend_process(tmp_path):
     """``run --precision`` in process mode: the frontend's argv carries it and its parser takes it (the child
     gets as far as opening the dataset, which is missing here: a dataset error, not an argument error)."""
     from dvi_slam.run import RunOptions, process_argv
 
     opt = RunOptions(system="dvi", sensors="mono-imu", solver="lm", precision="bf16", weights="w.pt")
-    ep = {name: f"tcp/127.0.0.1:{port}" for name, port in (("backend", 1), ("frontend", 2), ("player", 3))}
-    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", ep)["frontend"]
+    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", _ENDPOINTS)["frontend"]
     assert argv[argv.index("--precision") + 1] == "bf16"
-    r = subprocess.run([sys.executable, "-c", "import sys; from dvi_slam.processes import main_frontend; "
-                        "sys.exit(main_frontend(sys.argv[1:]))", *argv], capture_output=True, text=True, timeout=120)
+    r = _frontend_process(argv)
     assert r.returncode == 2 and "not a folder" in r.stderr, r.stderr
     bad = argv[:argv.index("--precision") + 1] + ["fp16"]
-    r = subprocess.run([sys.executable, "-c", "import sys; from dvi_slam.processes import main_frontend; "
-                        "sys.exit(main_frontend(sys.argv[1:]))", *bad], capture_output=True, text=True, timeout=120)
+    r = _frontend_process(bad)
     assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
 
 
@@ -301,15 +307,13 @@ def test_keyframe_flow_reaches_the_frontend_process(tmp_path):
     and a negative threshold is a usage error of the frontend's parser (exit 2 before any dataset is read)."""
     from dvi_slam.run import RunOptions, process_argv
 
-    ep = {name: f"tcp/127.0.0.1:{port}" for name, port in (("backend", 1), ("frontend", 2), ("player", 3))}
-    default = process_argv(str(tmp_path / "missing"), tmp_path / "out", RunOptions(system="dvi"), "ns", ep)
+    default = process_argv(str(tmp_path / "missing"), tmp_path / "out", RunOptions(system="dvi"), "ns", _ENDPOINTS)
     assert "--keyframe-flow" not in default["frontend"]
     opt = RunOptions(system="dvi", sensors="mono-imu", keyframe_flow=2.5)
-    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", ep)["frontend"]
+    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", _ENDPOINTS)["frontend"]
     assert float(argv[argv.index("--keyframe-flow") + 1]) == 2.5
-    code = "import sys; from dvi_slam.processes import main_frontend; sys.exit(main_frontend(sys.argv[1:]))"
-    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=120)
+    r = _frontend_process(argv)
     assert r.returncode == 2 and "not a folder" in r.stderr, r.stderr
     bad = argv[:argv.index("--keyframe-flow") + 1] + ["-1"] + argv[argv.index("--keyframe-flow") + 2:]
-    r = subprocess.run([sys.executable, "-c", code, *bad], capture_output=True, text=True, timeout=120)
+    r = _frontend_process(bad)
     assert r.returncode == 2 and "finite number >= 0" in r.stderr, r.stderr
