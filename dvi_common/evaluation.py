@@ -10,6 +10,10 @@ Metrics (all via :mod:`evo.core.metrics`):
 - RPE: relative pose error over pose pairs ``rpe_delta`` apart; translation in metres, rotation angle in
   degrees. Pairs are chosen on the ground truth (``pairs_from_reference``) so "metres travelled" means
   metres the body really travelled, whatever the estimate's scale.
+- Heading (yaw) error: the angle of the aligned estimate's world-frame rotation error ``R_est R_gt^T`` about
+  the ground truth's world z axis (swing-twist decomposition), in degrees. A VIO's yaw is unobservable, so
+  its drift shows here first; the tilt is held by gravity. It is the heading for ground truth whose world z
+  is vertical (EuRoC, TartanAir, ours).
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ class EvalResult:
         ate_rmse, ate_mean, ate_median, ate_max: ATE statistics (metres) over the matched poses.
         rpe_trans_rmse: RMSE of the RPE translation part (metres) over pose pairs ``rpe_delta`` apart.
         rpe_rot_rmse_deg: RMSE of the RPE rotation angle (degrees) over the same pairs.
+        yaw_rmse_deg, yaw_max_deg: RMS and largest magnitude of the heading error (degrees; module
+            docstring) over the matched poses.
         n_matched: number of associated (est, gt) pose pairs.
         n_est, n_gt: number of poses in the inputs.
         align: the alignment mode used (one of :data:`ALIGN_MODES`).
@@ -73,6 +79,8 @@ class EvalResult:
     rpe_delta: float
     rpe_unit: str
     rpe_fallback: bool = False
+    yaw_rmse_deg: float = float("nan")
+    yaw_max_deg: float = float("nan")
     est_aligned: Trajectory | None = field(default=None, repr=False)
     gt_matched: Trajectory | None = field(default=None, repr=False)
 
@@ -188,6 +196,21 @@ def _rpe(gt_sync: PoseTrajectory3D, est_sync: PoseTrajectory3D,
     return trans, rot, float(delta), "f", True
 
 
+def heading_errors_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
+    """Heading error per pose: the twist angle about world z of ``R_est R_gt^T``.
+
+    Args:
+        R_est, R_gt: (N,3,3) world-from-body rotations in one world frame (the estimate already aligned).
+
+    Returns:
+        (N,) signed angles in degrees, in (-180, 180].
+    """
+    dR = R_est @ np.swapaxes(R_gt, 1, 2)
+    # the twist of quaternion (w, x, y, z) about z is 2 atan2(z, w); from the matrix, R10 - R01 = 4 w z and
+    # 1 + trace = 4 w^2, both unchanged by the quaternion's sign, so no conversion or sign choice is needed
+    return np.degrees(2.0 * np.arctan2(dR[:, 1, 0] - dR[:, 0, 1], 1.0 + np.trace(dR, axis1=1, axis2=2)))
+
+
 def _check_args(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> None:
     if align not in ALIGN_MODES:
         raise ValueError(f"align must be one of {ALIGN_MODES}, got {align!r}")
@@ -229,6 +252,7 @@ def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff: floa
     ape.process_data((gt_sync, est_sync))
     stat = metrics.StatisticsType
     rpe_trans, rpe_rot, delta_used, unit_used, fell_back = _rpe(gt_sync, est_sync, rpe_delta, rpe_unit)
+    yaw = heading_errors_deg(np.asarray(est_sync.poses_se3)[:, :3, :3], np.asarray(gt_sync.poses_se3)[:, :3, :3])
 
     return EvalResult(
         ate_rmse=float(ape.get_statistic(stat.rmse)),
@@ -245,6 +269,8 @@ def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff: floa
         rpe_delta=float(delta_used),
         rpe_unit=unit_used,
         rpe_fallback=fell_back,
+        yaw_rmse_deg=float(np.sqrt(np.mean(yaw ** 2))),
+        yaw_max_deg=float(np.max(np.abs(yaw))),
         est_aligned=from_evo(est_sync),
         gt_matched=from_evo(gt_sync),
     )

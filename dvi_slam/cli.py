@@ -87,6 +87,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(json.dumps(out))
     else:
         print(f"ATE RMSE ({args.align}): {res.ate_rmse:.4f} m   RPE trans RMSE: {res.rpe_trans_rmse:.4f} m   "
+              f"RPE rot RMSE: {res.rpe_rot_rmse_deg:.2f} deg   yaw RMSE: {res.yaw_rmse_deg:.2f} deg   "
               f"matched: {res.n_matched}" + ("" if args.no_plot else f"   plot: {plot}"))
     return 0
 

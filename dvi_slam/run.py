@@ -229,6 +229,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
                "resolution": resolution_text(opt.resolution),
                **({"precision": opt.precision} if opt.system == "dvi" else {}),
                **({"keyframe_flow": opt.keyframe_flow} if opt.keyframe_flow is not None else {}),
+               "window": opt.window, **({"iterations": opt.iterations} if opt.system == "dvi" else {}),
                "mode": "sequential" if sequential else "processes", "frames": len(traj),
                "keyframes": len(kfs), "wall_s": round(timing["wall_s"], 3),
                "sequence_duration_s": round(duration, 3),
@@ -249,7 +250,8 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         r_se3 = evaluate(traj, gt, align="se3")
         r_sim3 = evaluate(traj, gt, align="sim3")
         metrics.update({"ate_rmse": r_se3.ate_rmse, "ate_scale_rmse": r_sim3.ate_rmse, "sim3_scale": r_sim3.scale,
-                        "rpe_trans_rmse": r_se3.rpe_trans_rmse, "n_matched": r_se3.n_matched,
+                        "rpe_trans_rmse": r_se3.rpe_trans_rmse, "rpe_rot_rmse_deg": r_se3.rpe_rot_rmse_deg,
+                        "yaw_rmse_deg": r_se3.yaw_rmse_deg, "n_matched": r_se3.n_matched,
                         "gt_length_m": round(r_se3.gt_matched.length(), 3),
                         "est_length_m": round(traj.length(), 3)})
         if len(kfs) >= 3:

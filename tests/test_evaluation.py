@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from dvi_common.data.types import Trajectory
 from dvi_common.errors import DataError
-from dvi_common.evaluation import EvalResult, evaluate, from_evo, load_trajectory, to_evo
+from dvi_common.evaluation import EvalResult, evaluate, from_evo, heading_errors_deg, load_trajectory, to_evo
 from dvi_common.geometry import make_T, pos_quat_from_T
 from dvi_common.plotting import plot_trajectories
 from dvi_common.trajectory_io import read_tum, write_tum
@@ -258,8 +258,25 @@ def test_to_dict_is_json_safe(gt):
     assert "est_aligned" not in d and "gt_matched" not in d
     assert json.loads(json.dumps(d)) == d
     assert set(d) >= {"ate_rmse", "ate_mean", "ate_median", "ate_max", "rpe_trans_rmse", "rpe_rot_rmse_deg",
-                      "n_matched", "n_est", "n_gt", "align", "scale", "rpe_delta", "rpe_unit"}
+                      "yaw_rmse_deg", "yaw_max_deg", "n_matched", "n_est", "n_gt", "align", "scale", "rpe_delta", "rpe_unit"}
     assert isinstance(d["n_matched"], int) and isinstance(d["ate_rmse"], float)
+
+
+def test_heading_error_reads_yaw_and_ignores_tilt(rng, gt):
+    """Orientations perturbed about world z by +-d (positions unchanged, so the alignment is the identity)
+    read d of heading error; perturbed about world x by as much they read none."""
+    d_deg = 2.0
+    signs = np.where(np.arange(len(gt)) % 2 == 0, 1.0, -1.0)
+    for axis, want in (("z", d_deg), ("x", 0.0)):
+        dR = Rotation.from_euler(axis, (signs * d_deg)[:, None], degrees=True).as_matrix()
+        est = Trajectory(gt.t, make_T(dR @ gt.T[:, :3, :3], gt.T[:, :3, 3]))
+        r = evaluate(est, gt)
+        assert r.yaw_rmse_deg == pytest.approx(want, abs=1e-6) and r.yaw_max_deg == pytest.approx(want, abs=1e-6)
+    # signed, either quaternion sign, and right through +-180 deg
+    angles = np.array([-179.0, -30.0, 0.0, 45.0, 179.0])
+    R_gt = Rotation.from_rotvec(rng.normal(size=(len(angles), 3))).as_matrix()
+    R_est = Rotation.from_euler("z", angles[:, None], degrees=True).as_matrix() @ R_gt
+    assert heading_errors_deg(R_est, R_gt) == pytest.approx(angles, abs=1e-9)
 
 
 # ----------------------------------------------------------------------------- (f) plotting

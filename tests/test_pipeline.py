@@ -20,8 +20,8 @@ from dvi_common.trajectory_io import read_tum
 from dvi_common.transport import free_port
 from dvi_slam.run import RunOptions, evaluate_run, run_sequential
 
-REQUIRED_METRICS = ("system", "sensors", "solver", "ate_rmse", "ate_scale_rmse", "frames", "keyframes", "wall_s",
-                    "rtf", "peak_rss_mb")
+REQUIRED_METRICS = ("system", "sensors", "solver", "window", "ate_rmse", "ate_scale_rmse", "rpe_rot_rmse_deg",
+                    "yaw_rmse_deg", "frames", "keyframes", "wall_s", "rtf", "peak_rss_mb")
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +37,7 @@ def test_sequential_stereo_run(synth_seq, tmp_path):
     timing = run_sequential(seq, tmp_path, opt)
     m = evaluate_run(seq, tmp_path, opt, timing, sequential=True)
     assert all(k in m for k in REQUIRED_METRICS)
+    assert m["window"] == opt.window and 0.0 <= m["yaw_rmse_deg"] < 180.0
     assert m["frames"] > 0.4 * len(seq)  # frames before the visual-inertial initialisation have no pose
     assert m["ate_rmse"] < 0.1, m
 
