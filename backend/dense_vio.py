@@ -49,10 +49,22 @@ GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
-def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float]) -> gtsam.PriorFactorPose3:
-    """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations."""
+def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float],
+                yaw_sigma: float | None = None) -> gtsam.PriorFactorPose3:
+    """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations; ``yaw_sigma`` (rad), when
+    given, replaces the rotation sigma about world z (the heading) and leaves it for the tilt.
+
+    GTSAM's pose prior measures rotation in the body tangent, where a heading change ``Rz(d) R`` is
+    ``d R^T e_z``, so the rotation block is ``s_tilt^2 (I - u u^T) + s_yaw^2 u u^T`` with ``u = R^T e_z``.
+    """
     rs, ts = sigmas
-    return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
+    if yaw_sigma is None:
+        return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
+    u = pose.rotation().matrix()[2]  # R^T e_z: world z in body coordinates
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = rs ** 2 * (np.eye(3) - np.outer(u, u)) + yaw_sigma ** 2 * np.outer(u, u)
+    cov[3:, 3:] = ts ** 2 * np.eye(3)
+    return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
 STILL_FLOW_RAD = 0.02
@@ -75,6 +87,12 @@ class DenseVioConfig:
         fm_gate_px: the feature-metric factor's gate on the re-projection misfit (full-resolution px; 0: no
             gate; :func:`backend.dense_visual.reduce_source`).
         first_pose_sigma: (rotation rad, translation m) prior on the first keyframe (the gauge).
+        first_yaw_sigma: with an IMU, the first keyframe's heading (rotation about world z) prior, rad; None
+            keeps ``first_pose_sigma``'s rotation sigma for it. The heading is a gauge freedom of a VIO, like
+            the position, so nothing else holds it: the tilt prior may be loose (the accelerometer levels the
+            first pose only roughly in motion), the heading's should not be. Held at the tilt's 0.05 rad, the
+            LM window turned as a whole between marginalisations, up to 0.5 deg per keyframe on the replayed
+            MH_03 flight, against the gyro's 0.03 deg.
         first_velocity_sigma: m/s prior on the first keyframe's velocity (around the given value).
         gyro_bias_sigma, accel_bias_sigma: prior on the first keyframe's biases, around zero; for the gyro
             around the mean rate instead when the first keyframe pair is at rest (:meth:`_rest_start_bias`).
@@ -97,6 +115,7 @@ class DenseVioConfig:
     fm_scale: float = 1.0
     fm_gate_px: float = FM_BASIN_PX
     first_pose_sigma: tuple[float, float] = (1e-3, 1e-3)
+    first_yaw_sigma: float | None = None
     first_velocity_sigma: float = 0.1
     gyro_bias_sigma: float = 0.01
     accel_bias_sigma: float = 0.1
@@ -203,7 +222,8 @@ class DenseVioBackend:
             values.insert(X(n), gtsam.Pose3(T_wb))
             values.insert(V(n), v0)
             values.insert(B(n), make_bias())
-            factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T_wb), self.cfg.first_pose_sigma)
+            factors[PRIOR_POSE] = _pose_prior(n, gtsam.Pose3(T_wb), self.cfg.first_pose_sigma,
+                                              self.cfg.first_yaw_sigma)
             factors[PRIOR_VEL] = gtsam.PriorFactorVector(V(n), v0, gtsam.noiseModel.Isotropic.Sigma(
                 3, self.cfg.first_velocity_sigma))
             factors[PRIOR_BIAS] = self._bias_prior(n, make_bias())

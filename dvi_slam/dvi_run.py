@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 
 FIRST_VELOCITY_SIGMA = 0.5  # m/s: the first keyframe's velocity is unknown (0 +- this)
 FIRST_ROTATION_SIGMA = 0.05  # rad: levelled by the accelerometer, which also sees the motion's acceleration
+FIRST_YAW_SIGMA = 1e-4  # rad: the heading is a gauge (yaw 0 by definition), so it is held, not guessed
 
 
 def resolve_precision(precision: str, onnx_dir: str | None = None) -> str:
@@ -93,7 +94,8 @@ def backend_config(window: int = 8, zero_motion: bool = True):
     from backend.zero_motion import ZeroMotionConfig
 
     return DenseVioConfig(window=window, first_velocity_sigma=FIRST_VELOCITY_SIGMA,
-                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
+                          first_pose_sigma=(FIRST_ROTATION_SIGMA, 1e-3), first_yaw_sigma=FIRST_YAW_SIGMA,
+                          zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
 
 
 def frontend_config(iterations: int = 4, global_iterations: int = 0, keyframe_flow: float | None = None):

@@ -89,6 +89,51 @@ def test_oracle_correspondences_recover_the_trajectory_through_marginalisation(s
         assert rel < 0.6 * rel0, (f, rel, rel0)
 
 
+def test_first_pose_prior_holds_the_heading_and_leaves_the_tilt():
+    """``first_yaw_sigma`` sets the prior's sigma about world z only, whatever the first pose's attitude."""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    from backend.dense_vio import _pose_prior
+
+    R = gtsam.Rot3.Ypr(0.3, 0.4, -0.2)
+    pose = gtsam.Pose3(R, np.array([1.0, 2.0, 3.0]))
+    tilt_sigma, yaw_sigma = 0.05, 1e-4
+    f = _pose_prior(0, pose, (tilt_sigma, 1e-3), yaw_sigma)
+    for turn, sigma in ((gtsam.Rot3.Rz(yaw_sigma), yaw_sigma), (gtsam.Rot3.Rx(tilt_sigma), tilt_sigma),
+                        (gtsam.Rot3.Ry(tilt_sigma), tilt_sigma)):  # world-frame rotations of one sigma
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose3(turn.compose(R), pose.translation()))
+        assert 2.0 * f.error(v) == pytest.approx(1.0, rel=1e-6), sigma
+
+
+def test_held_heading_gauge_keeps_the_window_from_turning():
+    """Correspondences biased by a constant apparent rotation (0.3 grid px per frame of gap, like a network's
+    systematic error): with the first heading held loosely (0.05 rad, the tilt's sigma) the window turns as a
+    whole as it slides; held as a gauge it keeps the heading."""
+    from dvi_common.evaluation import heading_errors_deg
+
+    w = _World(n=16)
+    heading = {}
+    for yaw_sigma in (None, 1e-4):
+        cfg = DenseVioConfig(window=5, first_pose_sigma=(0.05, 1e-3), first_yaw_sigma=yaw_sigma)
+        be = DenseVioBackend(w.cam, EUROC_IMU_NOISE, 200.0, cfg)
+        rng = np.random.default_rng(0)
+        k_imu = 0
+        for k, t in enumerate(w.times):
+            k_imu = w.feed_imu(be, t, k_imu)
+            first = dict(T_wb=w.T_wb[0], velocity=w.vel[0]) if k == 0 else {}
+            be.add_keyframe(k, t, np.full(w.disp[0].shape, DISP_INIT), **first)
+            if k:
+                for it in range(3):
+                    p = w.packet([int(f) for f in be.state().frame_indices], rng, seq=k * 10 + it)
+                    p.target[..., 0] += 0.3 * (p.jj - p.ii)[:, None, None]
+                    be.apply_packet(p)
+        traj = be.keyframe_trajectory()
+        heading[yaw_sigma] = np.abs(heading_errors_deg(traj.T[:, :3, :3], w.T_wb[:, :3, :3])).max()
+    assert heading[1e-4] < 0.3 and heading[None] > 2.0 * heading[1e-4], heading  # degrees
+
+
 def test_keyframes_leaving_the_window_free_their_appearance():
     """The window's keyframes keep their full-resolution appearance maps for the feature-metric factor; the
     archive (every keyframe, for the global phase) drops them, so memory does not grow with them."""
