@@ -51,6 +51,7 @@ from dvi_common.payloads import Header, StatePayload, TrackedFeaturesPayload
 
 from .imu import imu_factor, make_bias, make_state, preintegrate, preintegration_params, propagate, state_T_wb
 from .imu_buffer import ImuBuffer
+from .priors import pose_prior
 from .vi_init import InitialisationError, ViInitResult, align_visual_inertial, is_static, static_init
 from .visual_sfm import sfm_poses, stereo_scale
 from .window_solvers import Isam2Window, LmWindow, SolverOptions
@@ -93,6 +94,10 @@ class ClassicVioConfig:
             same threshold between two keyframes gates the zero-motion update (``zero_motion``).
         prior_*: sigmas of the priors on the first state (rotation rad, position m, velocity m/s after
         alignment / static start, gyro bias rad/s, accel bias m/s^2).
+        prior_yaw_sigma: the first state's heading (rotation about world z), rad; None leaves it at
+            ``prior_rot_sigma``. The heading is a gauge freedom (:func:`backend.priors.pose_prior`); held at
+            0.02 rad it let the window turn as a whole on the replayed MH_03 flight (stereo LM: 0.389 m ATE,
+            against 0.112 m with 1e-4).
         init_refine: batch VI-BA over the initial keyframes before they enter the window.
     Marginalisation:
         reuse_observations: a track whose factor was marginalised restarts from its observations
@@ -117,6 +122,7 @@ class ClassicVioConfig:
     max_scale_rel_std: float = 0.1
     static_flow_px: float = 1.5
     prior_rot_sigma: float = 0.02
+    prior_yaw_sigma: float | None = 1e-4
     prior_pos_sigma: float = 1e-3
     prior_vel_sigma: float = 0.1
     prior_vel_sigma_static: float = 0.01
@@ -430,10 +436,10 @@ class ClassicVioBackend:
                 self.zero_motion_keyframes += 1
         else:
             state, bias = init
-            sig = np.r_[np.full(3, cfg.prior_rot_sigma), np.full(3, cfg.prior_pos_sigma)]
             vsig = cfg.prior_vel_sigma_static if static else cfg.prior_vel_sigma
             bsig = np.r_[np.full(3, cfg.prior_accel_bias_sigma), np.full(3, cfg.prior_gyro_bias_sigma)]
-            factors[self._handle()] = gtsam.PriorFactorPose3(X(k), state.pose(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+            factors[self._handle()] = pose_prior(X(k), state.pose(), cfg.prior_rot_sigma, cfg.prior_pos_sigma,
+                                                 cfg.prior_yaw_sigma)
             factors[self._handle()] = gtsam.PriorFactorVector(V(k), state.velocity(),
                                                               gtsam.noiseModel.Isotropic.Sigma(3, vsig))
             factors[self._handle()] = gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Diagonal.Sigmas(bsig))

@@ -30,6 +30,7 @@ from .dense_factor import DenseVisualFactor
 from .dense_visual import DEPTH_DAMPING, FM_BASIN_PX, EdgeData, grid_intrinsics, reduce_source
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
+from .priors import pose_prior
 from .window_solvers import Isam2Window, LmWindow, SolverOptions, copy_state
 from .zero_motion import ZeroMotionConfig, is_still, still_in_run, zero_motion_factors
 
@@ -51,20 +52,9 @@ LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe
 
 def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float],
                 yaw_sigma: float | None = None) -> gtsam.PriorFactorPose3:
-    """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations; ``yaw_sigma`` (rad), when
-    given, replaces the rotation sigma about world z (the heading) and leaves it for the tilt.
-
-    GTSAM's pose prior measures rotation in the body tangent, where a heading change ``Rz(d) R`` is
-    ``d R^T e_z``, so the rotation block is ``s_tilt^2 (I - u u^T) + s_yaw^2 u u^T`` with ``u = R^T e_z``.
-    """
-    rs, ts = sigmas
-    if yaw_sigma is None:
-        return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([rs] * 3 + [ts] * 3)))
-    u = pose.rotation().matrix()[2]  # R^T e_z: world z in body coordinates
-    cov = np.zeros((6, 6))
-    cov[:3, :3] = rs ** 2 * (np.eye(3) - np.outer(u, u)) + yaw_sigma ** 2 * np.outer(u, u)
-    cov[3:, 3:] = ts ** 2 * np.eye(3)
-    return gtsam.PriorFactorPose3(X(n), pose, gtsam.noiseModel.Gaussian.Covariance(cov))
+    """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations; ``yaw_sigma``: the
+    heading's (:func:`backend.priors.pose_prior`)."""
+    return pose_prior(X(n), pose, sigmas[0], sigmas[1], yaw_sigma)
 
 
 STILL_FLOW_RAD = 0.02

@@ -89,24 +89,6 @@ def test_oracle_correspondences_recover_the_trajectory_through_marginalisation(s
         assert rel < 0.6 * rel0, (f, rel, rel0)
 
 
-def test_first_pose_prior_holds_the_heading_and_leaves_the_tilt():
-    """``first_yaw_sigma`` sets the prior's sigma about world z only, whatever the first pose's attitude."""
-    import gtsam
-    from gtsam.symbol_shorthand import X
-
-    from backend.dense_vio import _pose_prior
-
-    R = gtsam.Rot3.Ypr(0.3, 0.4, -0.2)
-    pose = gtsam.Pose3(R, np.array([1.0, 2.0, 3.0]))
-    tilt_sigma, yaw_sigma = 0.05, 1e-4
-    f = _pose_prior(0, pose, (tilt_sigma, 1e-3), yaw_sigma)
-    for turn, sigma in ((gtsam.Rot3.Rz(yaw_sigma), yaw_sigma), (gtsam.Rot3.Rx(tilt_sigma), tilt_sigma),
-                        (gtsam.Rot3.Ry(tilt_sigma), tilt_sigma)):  # world-frame rotations of one sigma
-        v = gtsam.Values()
-        v.insert(X(0), gtsam.Pose3(turn.compose(R), pose.translation()))
-        assert 2.0 * f.error(v) == pytest.approx(1.0, rel=1e-6), sigma
-
-
 def test_held_heading_gauge_keeps_the_window_from_turning():
     """Correspondences biased by a constant apparent rotation (0.3 grid px per frame of gap, like a network's
     systematic error): with the first heading held loosely (0.05 rad, the tilt's sigma) the window turns as a
