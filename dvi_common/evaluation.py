@@ -13,7 +13,10 @@ Metrics (all via :mod:`evo.core.metrics`):
 - Heading (yaw) error: the angle of the aligned estimate's world-frame rotation error ``R_est R_gt^T`` about
   the ground truth's world z axis (swing-twist decomposition), in degrees. A VIO's yaw is unobservable, so
   its drift shows here first; the tilt is held by gravity. It is the heading for ground truth whose world z
-  is vertical (EuRoC, TartanAir, ours).
+  is vertical (EuRoC, TartanAir, ours). The SE(3) / Sim(3) alignment takes its heading from the positions, which
+  fix it only to about ATE / (their horizontal spread) rad: where the spread is below
+  :data:`HEADING_MIN_SPREAD_RATIO` times the ATE (a body at rest), the heading error is undefined (NaN, ``None``
+  in :meth:`EvalResult.to_dict`) rather than a number set by the alignment's noise.
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ RPE_UNITS = {"m": Unit.meters, "f": Unit.frames}
 MIN_MATCHED_POSES = 3
 """Fewest associated poses an evaluation accepts (Umeyama needs 3 non-collinear points)."""
 
+HEADING_MIN_SPREAD_RATIO = 10.0
+"""Horizontal RMS spread of the ground-truth positions, in ATEs, below which an aligned heading is not reported:
+the alignment's own heading is uncertain by about 1 / ratio rad (here about 6 deg)."""
+
 FALLBACK_RPE_DELTA_FRAMES = 1
 """RPE delta used when the requested one yields no pose pair (trajectory too short)."""
 
@@ -54,7 +61,7 @@ class EvalResult:
         rpe_trans_rmse: RMSE of the RPE translation part (metres) over pose pairs ``rpe_delta`` apart.
         rpe_rot_rmse_deg: RMSE of the RPE rotation angle (degrees) over the same pairs.
         yaw_rmse_deg, yaw_max_deg: RMS and largest magnitude of the heading error (degrees; module
-            docstring) over the matched poses.
+            docstring) over the matched poses; NaN where the alignment leaves the heading undetermined.
         n_matched: number of associated (est, gt) pose pairs.
         n_est, n_gt: number of poses in the inputs.
         align: the alignment mode used (one of :data:`ALIGN_MODES`).
@@ -87,7 +94,8 @@ class EvalResult:
     _NOT_IN_DICT = ("est_aligned", "gt_matched")
 
     def to_dict(self) -> dict:
-        """JSON-safe summary (Python floats / ints / strs / bools); the trajectories are left out."""
+        """JSON-safe summary (Python floats / ints / strs / bools, ``None`` for an undefined (NaN) float); the
+        trajectories are left out."""
         out = {}
         for f in fields(self):
             if f.name in self._NOT_IN_DICT:
@@ -98,7 +106,7 @@ class EvalResult:
             elif isinstance(v, (int, np.integer)):
                 out[f.name] = int(v)
             elif isinstance(v, (float, np.floating)):
-                out[f.name] = float(v)
+                out[f.name] = float(v) if math.isfinite(v) else None
             else:
                 out[f.name] = str(v)
         return out
@@ -211,6 +219,12 @@ def heading_errors_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
     return np.degrees(2.0 * np.arctan2(dR[:, 1, 0] - dR[:, 0, 1], 1.0 + np.trace(dR, axis1=1, axis2=2)))
 
 
+def _horizontal_spread(traj: PoseTrajectory3D) -> float:
+    """RMS distance (m) of the positions from their mean in the world x-y plane."""
+    xy = traj.positions_xyz[:, :2]
+    return float(np.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))))
+
+
 def _check_args(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> None:
     if align not in ALIGN_MODES:
         raise ValueError(f"align must be one of {ALIGN_MODES}, got {align!r}")
@@ -253,9 +267,12 @@ def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff: floa
     stat = metrics.StatisticsType
     rpe_trans, rpe_rot, delta_used, unit_used, fell_back = _rpe(gt_sync, est_sync, rpe_delta, rpe_unit)
     yaw = heading_errors_deg(np.asarray(est_sync.poses_se3)[:, :3, :3], np.asarray(gt_sync.poses_se3)[:, :3, :3])
+    ate_rmse = float(ape.get_statistic(stat.rmse))
+    if align in ("se3", "sim3") and _horizontal_spread(gt_sync) < HEADING_MIN_SPREAD_RATIO * ate_rmse:
+        yaw = np.full_like(yaw, np.nan)
 
     return EvalResult(
-        ate_rmse=float(ape.get_statistic(stat.rmse)),
+        ate_rmse=ate_rmse,
         ate_mean=float(ape.get_statistic(stat.mean)),
         ate_median=float(ape.get_statistic(stat.median)),
         ate_max=float(ape.get_statistic(stat.max)),

@@ -86,8 +86,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
     else:
+        yaw = (f"{res.yaw_rmse_deg:.2f} deg" if math.isfinite(res.yaw_rmse_deg)
+               else "n/a (the positions do not fix the heading)")
         print(f"ATE RMSE ({args.align}): {res.ate_rmse:.4f} m   RPE trans RMSE: {res.rpe_trans_rmse:.4f} m   "
-              f"RPE rot RMSE: {res.rpe_rot_rmse_deg:.2f} deg   yaw RMSE: {res.yaw_rmse_deg:.2f} deg   "
+              f"RPE rot RMSE: {res.rpe_rot_rmse_deg:.2f} deg   yaw RMSE: {yaw}   "
               f"matched: {res.n_matched}" + ("" if args.no_plot else f"   plot: {plot}"))
     return 0
 

@@ -251,7 +251,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         r_sim3 = evaluate(traj, gt, align="sim3")
         metrics.update({"ate_rmse": r_se3.ate_rmse, "ate_scale_rmse": r_sim3.ate_rmse, "sim3_scale": r_sim3.scale,
                         "rpe_trans_rmse": r_se3.rpe_trans_rmse, "rpe_rot_rmse_deg": r_se3.rpe_rot_rmse_deg,
-                        "yaw_rmse_deg": r_se3.yaw_rmse_deg, "n_matched": r_se3.n_matched,
+                        "yaw_rmse_deg": r_se3.to_dict()["yaw_rmse_deg"], "n_matched": r_se3.n_matched,
                         "gt_length_m": round(r_se3.gt_matched.length(), 3),
                         "est_length_m": round(traj.length(), 3)})
         if len(kfs) >= 3:

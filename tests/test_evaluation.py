@@ -258,7 +258,8 @@ def test_to_dict_is_json_safe(gt):
     assert "est_aligned" not in d and "gt_matched" not in d
     assert json.loads(json.dumps(d)) == d
     assert set(d) >= {"ate_rmse", "ate_mean", "ate_median", "ate_max", "rpe_trans_rmse", "rpe_rot_rmse_deg",
-                      "yaw_rmse_deg", "yaw_max_deg", "n_matched", "n_est", "n_gt", "align", "scale", "rpe_delta", "rpe_unit"}
+                      "yaw_rmse_deg", "yaw_max_deg", "n_matched", "n_est", "n_gt", "align", "scale", "rpe_delta",
+                      "rpe_unit"}
     assert isinstance(d["n_matched"], int) and isinstance(d["ate_rmse"], float)
 
 
@@ -277,6 +278,26 @@ def test_heading_error_reads_yaw_and_ignores_tilt(rng, gt):
     R_gt = Rotation.from_rotvec(rng.normal(size=(len(angles), 3))).as_matrix()
     R_est = Rotation.from_euler("z", angles[:, None], degrees=True).as_matrix() @ R_gt
     assert heading_errors_deg(R_est, R_gt) == pytest.approx(angles, abs=1e-9)
+
+
+def test_heading_is_undefined_where_the_positions_do_not_fix_the_alignment(rng, gt):
+    """A body at rest (positions within a few mm) with a millimetre-level estimate: the SE(3) alignment's heading
+    is set by noise, so no yaw error is reported (NaN; None in the dict); alignment by the first pose keeps it."""
+    n = 60
+    t = np.arange(n) * 0.05
+    R = np.repeat(Rotation.from_euler("z", 30.0, degrees=True).as_matrix()[None], n, axis=0)
+    p_gt = np.array([1.0, 2.0, 0.5]) + rng.normal(scale=1e-3, size=(n, 3))
+    standing = Trajectory(t, make_T(R, p_gt))
+    est = Trajectory(t, make_T(R, p_gt + rng.normal(scale=2e-3, size=(n, 3))))
+    r = evaluate(est, standing)
+    assert np.isnan(r.yaw_rmse_deg) and np.isnan(r.yaw_max_deg) and r.ate_rmse < 0.01
+    d = r.to_dict()
+    assert d["yaw_rmse_deg"] is None and json.loads(json.dumps(d)) == d
+    assert evaluate(est, standing, align="origin").yaw_rmse_deg == pytest.approx(0.0, abs=1e-9)
+    # the same estimate error on a moving body: the positions fix the heading and it is reported
+    p_est = gt.T[:, :3, 3] + rng.normal(scale=2e-3, size=(len(gt), 3))
+    moving = evaluate(Trajectory(gt.t, make_T(gt.T[:, :3, :3], p_est)), gt)
+    assert np.isfinite(moving.yaw_rmse_deg) and moving.yaw_rmse_deg < 0.5
 
 
 # ----------------------------------------------------------------------------- (f) plotting
