@@ -53,7 +53,7 @@ LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe
 def _pose_prior(n: int, pose: gtsam.Pose3, sigmas: tuple[float, float],
                 yaw_sigma: float | None = None) -> gtsam.PriorFactorPose3:
     """Prior on X(n) at ``pose`` with (rotation rad, translation m) standard deviations; ``yaw_sigma``: the
-    heading's (:func:`backend.priors.pose_prior`)."""
+    heading's own sigma, rad (None: the rotation sigma; see :func:`backend.priors.pose_prior`)."""
     return pose_prior(X(n), pose, sigmas[0], sigmas[1], yaw_sigma)
 
 

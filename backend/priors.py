@@ -15,7 +15,13 @@ def pose_prior(key: int, pose: gtsam.Pose3, rot_sigma: float, trans_sigma: float
     freedom: only this prior (carried on by marginalisation) holds it. GTSAM's pose prior measures rotation in
     the body tangent, where a heading change ``Rz(d) R`` is ``d R^T e_z``, so the rotation block is
     ``rot_sigma^2 (I - u u^T) + yaw_sigma^2 u u^T`` with ``u = R^T e_z``.
+
+    Raises:
+        ValueError: a sigma that is not a finite number > 0 (a zero sigma makes the covariance singular).
     """
+    for name, v in (("rot_sigma", rot_sigma), ("trans_sigma", trans_sigma), ("yaw_sigma", yaw_sigma)):
+        if v is not None and not (v > 0.0 and np.isfinite(v)):
+            raise ValueError(f"{name} must be a finite number > 0, got {v}")
     if yaw_sigma is None:
         return gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Diagonal.Sigmas(
             np.array([rot_sigma] * 3 + [trans_sigma] * 3)))

@@ -44,9 +44,11 @@ RPE_UNITS = {"m": Unit.meters, "f": Unit.frames}
 MIN_MATCHED_POSES = 3
 """Fewest associated poses an evaluation accepts (Umeyama needs 3 non-collinear points)."""
 
-HEADING_MIN_SPREAD_RATIO = 10.0
-"""Horizontal RMS spread of the ground-truth positions, in ATEs, below which an aligned heading is not reported:
-the alignment's own heading is uncertain by about 1 / ratio rad (here about 6 deg)."""
+HEADING_MIN_SPREAD_RATIO = 3.0
+"""Horizontal RMS spread of the ground-truth positions, in ATEs, below which an aligned heading is not reported.
+A systematic position error can turn the alignment's heading by up to about 1 / ratio rad (here 19 deg), random
+error by far less; a bad run in a small room stays reported, a body at rest does not (the standing EuRoC excerpt
+reads 0.3)."""
 
 FALLBACK_RPE_DELTA_FRAMES = 1
 """RPE delta used when the requested one yields no pose pair (trajectory too short)."""

@@ -37,7 +37,7 @@ def test_sequential_stereo_run(synth_seq, tmp_path):
     timing = run_sequential(seq, tmp_path, opt)
     m = evaluate_run(seq, tmp_path, opt, timing, sequential=True)
     assert all(k in m for k in REQUIRED_METRICS)
-    assert m["window"] == opt.window and 0.0 <= m["yaw_rmse_deg"] < 180.0
+    assert m["window"] == opt.window and m["yaw_rmse_deg"] is not None and 0.0 <= m["yaw_rmse_deg"] < 180.0
     assert m["frames"] > 0.4 * len(seq)  # frames before the visual-inertial initialisation have no pose
     assert m["ate_rmse"] < 0.1, m
 

@@ -36,3 +36,10 @@ def test_without_a_heading_sigma_the_prior_is_isotropic():
     pose = gtsam.Pose3(R, np.zeros(3))
     f = pose_prior(X(0), pose, TILT_SIGMA, TRANS_SIGMA)
     assert _chi2(f, gtsam.Pose3(gtsam.Rot3.Rz(TILT_SIGMA).compose(R), np.zeros(3))) == pytest.approx(1.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("sigmas", [(0.0, TRANS_SIGMA, None), (TILT_SIGMA, -1.0, None), (TILT_SIGMA, TRANS_SIGMA, 0.0),
+                                    (TILT_SIGMA, TRANS_SIGMA, float("nan"))])
+def test_a_sigma_that_is_not_positive_is_refused(sigmas):
+    with pytest.raises(ValueError, match="sigma"):
+        pose_prior(X(0), gtsam.Pose3(), *sigmas)
