@@ -14,6 +14,7 @@ train:
   frames: 7
   iters: 15
   edge_radius: 2
+  flow_range: [1.0, 4.0]  # mean flow between consecutive clip frames, grid px, drawn per clip (validation keeps this default); the replayed MH_03 floor skim reaches 5.5 px at its 90th percentile (README)
   lr: 2.5e-4
   steps: 100000
   checkpoint_every: 500

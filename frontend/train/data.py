@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dvi_common.synth.generator import random_clip
+from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX, random_clip
 
 from .. import lie_torch as lie
 from ..clip_solver import DISP_INIT, clip_edges, grid_intrinsics, grid_inverse_depth
@@ -110,9 +110,11 @@ def add_imu_terms(ct: ClipTensors, times: np.ndarray, T_wc0: np.ndarray, T_bc: n
 
 
 def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
-                   n_fixed: int = 2, with_imu: bool = False) -> ClipTensors:
-    """A synthetic clip from world ``seed`` (with IMU terms for visual-inertial stages if asked)."""
-    c = random_clip(seed, n_frames=n_frames, width=width, height=height)
+                   n_fixed: int = 2, with_imu: bool = False,
+                   flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX) -> ClipTensors:
+    """A synthetic clip from world ``seed`` (with IMU terms for visual-inertial stages if asked), its frames
+    spaced for a mean consecutive flow drawn from ``flow_range`` (grid px; :func:`random_clip`)."""
+    c = random_clip(seed, n_frames=n_frames, width=width, height=height, flow_range=flow_range)
     ct = make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
     if with_imu:
         from dvi_common.data.types import EUROC_IMU_NOISE

@@ -19,8 +19,11 @@ import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
+
+from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX
 
 from ..clip_solver import in_precision, resolve_net_dtype, run_clip, use_fast_layout
 from ..device import resolve_device
@@ -63,6 +66,7 @@ class TrainConfig:
     frames: int = 7
     iters: int = 15
     edge_radius: int = 2
+    flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX  # clips' mean consecutive flow, grid px (drawn per clip)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
@@ -115,9 +119,22 @@ def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfi
     unknown = set(data) - known
     if unknown:
         raise ValueError(f"unknown training option(s) {sorted(unknown)}; known: {sorted(known)}")
+    if "flow_range" in data:
+        data["flow_range"] = _flow_range(data["flow_range"])
     cfg = TrainConfig(**data)
     resolve_net_dtype(cfg.autocast, torch.device("cpu"))  # validates the name
     return cfg
+
+
+def _flow_range(value) -> tuple[float, float]:
+    """``flow_range`` as (low, high) grid pixels, 0 < low <= high (YAML gives a list)."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"flow_range wants [low, high] in grid pixels, got {value!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"flow_range wants 0 < low <= high, got {value!r}")
+    return lo, hi
 
 
 def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
@@ -221,11 +238,11 @@ class Trainer:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
-                        "appearance_only"):  # what the run trains on: a resume keeps it
-                if key in saved and saved[key] != getattr(train_cfg, key):
-                    log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
-                                getattr(train_cfg, key))
-                    setattr(train_cfg, key, saved[key])
+                        "appearance_only", "flow_range"):  # what the run trains on: a resume keeps it
+                kept = tuple(saved[key]) if key == "flow_range" and key in saved else saved.get(key)
+                if key in saved and kept != getattr(train_cfg, key):
+                    log.warning("resume: keeping the run's %s=%s (asked for %s)", key, kept, getattr(train_cfg, key))
+                    setattr(train_cfg, key, kept)
             if "losses" in saved and saved["losses"] != asdict(train_cfg.losses):
                 # the loss weights are part of what the run optimises: a resume keeps them
                 log.warning("resume: keeping the run's loss weights %s (asked for %s)", saved["losses"],
@@ -248,7 +265,7 @@ class Trainer:
             from .dataset_source import DatasetClipSampler
 
             self.sampler = DatasetClipSampler(train_cfg.data, train_cfg.width, train_cfg.height, train_cfg.frames,
-                                              train_cfg.edge_radius)
+                                              train_cfg.edge_radius, train_cfg.flow_range)
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
@@ -390,7 +407,7 @@ class Trainer:
             clip = self.sampler.clip(self.clip_seed(), self.n_fixed(), with_imu=vi)
         else:
             clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
-                                  with_imu=vi)
+                                  with_imu=vi, flow_range=c.flow_range)
         clip = clip.to(self.device)
         self.model.train()
         t_forward = self._clock()
