@@ -14,7 +14,7 @@ train:
   frames: 7
   iters: 15
   edge_radius: 2
-  flow_range: [1.0, 4.0]  # mean flow between consecutive clip frames, grid px, drawn per clip (validation keeps this default); the replayed MH_03 floor skim reaches 5.5 px at its 90th percentile (README)
+  flow_range: [1.0, 4.0]  # target mean flow between consecutive clip frames (grid px at the training size), drawn per clip; frames at most 12 apart (MAX_CLIP_FRAME_STEP), so slow clips may fall short of a high target; synthetic validation keeps 1-4
   lr: 2.5e-4
   steps: 100000
   checkpoint_every: 500

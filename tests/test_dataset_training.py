@@ -53,6 +53,22 @@ def test_training_step_on_recorded_data(recordings, tmp_path):
     assert np.isfinite(m["loss"]) and m["flow_epe"] > 0
 
 
+def test_the_trainers_flow_range_spaces_the_recorded_clips(recordings, tmp_path):
+    def mean_flow(fr):
+        cfg = TrainConfig(stage=1, steps=1, width=64, height=48, frames=3, iters=2, edge_radius=1,
+                          data=str(recordings), device="cpu", flow_range=fr)
+        tr = Trainer(tmp_path / f"run{fr[0]}", cfg, TINY)
+        assert tr.sampler.flow_range == tuple(float(v) for v in fr)
+        flows = []
+        for seed in range(4):
+            c = tr.sampler.clip(seed)
+            grid = torch.stack(torch.meshgrid(torch.arange(8.0), torch.arange(6.0), indexing="xy"), -1)
+            flows.append(float(((c.coords_gt - grid).norm(dim=-1) * c.valid_gt).sum() / c.valid_gt.sum()))
+        return np.mean(flows)
+
+    assert mean_flow([0.2, 0.2]) < 0.5 * mean_flow([2.0, 2.0])
+
+
 def test_clip_evaluation_on_a_recording(recordings):
     s = ClipEvalSettings(clips=2, frames=3, iters=2, width=64, height=48, edge_radius=1)
     clips = dataset_clips(str(recordings / "seq21"), s)

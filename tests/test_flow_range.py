@@ -19,9 +19,10 @@ RUN = dict(stage=1, steps=1, width=64, height=48, frames=3, iters=2, edge_radius
 def test_flow_range_is_parsed_and_checked():
     assert train_config_from({}).flow_range == CLIP_MEAN_FLOW_GRID_PX
     assert train_config_from(apply_overrides({}, ["flow_range=[2, 8]"])).flow_range == (2.0, 8.0)
-    for bad in ("[4, 2]", "[0, 3]", "3", "[1, .nan]", "[1, 2, 3]"):
+    for bad in ("[4, 2]", "[0, 3]", "3", "'28'", "[1, .nan]", "[1, 2, 3]"):
         with pytest.raises(ValueError, match="flow_range"):
             train_config_from(apply_overrides({}, [f"flow_range={bad}"]))
+    assert TrainConfig(flow_range=[2, 8]).flow_range == (2.0, 8.0)  # built directly too (tests, scripts)
 
 
 def _mean_flow(seed: int, flow_range) -> float:
@@ -47,11 +48,22 @@ def _first_loss(out) -> float:
 
 def test_the_trainer_draws_its_clips_with_the_range_and_a_resume_keeps_it(tmp_path):
     losses = {}
-    for name, fr in (("default", CLIP_MEAN_FLOW_GRID_PX), ("wide", (6.0, 8.0))):
+    for name, fr in (("default", CLIP_MEAN_FLOW_GRID_PX), ("again", CLIP_MEAN_FLOW_GRID_PX), ("wide", [6.0, 8.0])):
         torch.manual_seed(0)
         Trainer(tmp_path / name, TrainConfig(**RUN, flow_range=fr), TINY).run(max_steps=1, progress=False)
         losses[name] = _first_loss(tmp_path / name)
     assert np.isfinite(list(losses.values())).all()
-    assert losses["default"] != losses["wide"]  # same seeds and weights: only the clip spacing differs
+    assert losses["default"] == losses["again"]  # a step is deterministic ...
+    assert losses["default"] != losses["wide"]  # ... so only the clip spacing makes this differ
     resumed = Trainer(tmp_path / "wide", TrainConfig(**RUN), TINY)  # resumed without the option
     assert resumed.cfg.flow_range == (6.0, 8.0)
+
+
+def test_a_run_from_before_the_option_resumes_on_the_default_range(tmp_path):
+    torch.manual_seed(0)
+    Trainer(tmp_path / "old", TrainConfig(**RUN), TINY).run(max_steps=1, progress=False)
+    ck = torch.load(tmp_path / "old" / "last.pt", map_location="cpu", weights_only=False)
+    del ck["train_config"]["flow_range"]  # as saved before the option existed
+    torch.save(ck, tmp_path / "old" / "last.pt")
+    resumed = Trainer(tmp_path / "old", TrainConfig(**RUN, flow_range=(6.0, 8.0)), TINY)
+    assert resumed.cfg.flow_range == CLIP_MEAN_FLOW_GRID_PX

@@ -4,7 +4,7 @@ our synthetic ASL output), as an alternative to the generator.
 Clip k of a run is drawn from ``seed + k`` (sequence, start, target flow), so resuming at step k
 reproduces the data stream, as with synthetic clips. Frames are spaced like the generator's clips: the
 smallest step whose mean consecutive flow (from the first frame's depth and the ground-truth poses)
-reaches a target drawn from ``CLIP_MEAN_FLOW_GRID_PX``.
+reaches a target drawn from ``flow_range`` (default ``CLIP_MEAN_FLOW_GRID_PX``; the training option of that name).
 """
 
 from __future__ import annotations

@@ -88,6 +88,9 @@ class TrainConfig:
     data: str = "synthetic"  # or a dataset folder with poses and depth (TartanAir, TUM RGB-D, ...), or a folder of them
     losses: LossWeights = field(default_factory=LossWeights)
 
+    def __post_init__(self):
+        self.flow_range = _flow_range(self.flow_range)
+
 
 WARMUP_FRACTION = 0.01
 KICK_SEED_OFFSET = 1 << 40  # state-kick generator seed = clip seed + this (clip seeds stay far below)
@@ -119,8 +122,6 @@ def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfi
     unknown = set(data) - known
     if unknown:
         raise ValueError(f"unknown training option(s) {sorted(unknown)}; known: {sorted(known)}")
-    if "flow_range" in data:
-        data["flow_range"] = _flow_range(data["flow_range"])
     cfg = TrainConfig(**data)
     resolve_net_dtype(cfg.autocast, torch.device("cpu"))  # validates the name
     return cfg
@@ -128,6 +129,8 @@ def train_config_from(section: dict | None = None, /, **overrides) -> TrainConfi
 
 def _flow_range(value) -> tuple[float, float]:
     """``flow_range`` as (low, high) grid pixels, 0 < low <= high (YAML gives a list)."""
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"flow_range wants [low, high] in grid pixels, got {value!r}")
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
@@ -239,7 +242,9 @@ class Trainer:
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
                         "appearance_only", "flow_range"):  # what the run trains on: a resume keeps it
-                kept = tuple(saved[key]) if key == "flow_range" and key in saved else saved.get(key)
+                if key == "flow_range":  # runs from before the option drew their clips from the default range
+                    saved = {**saved, key: tuple(saved.get(key, CLIP_MEAN_FLOW_GRID_PX))}
+                kept = saved.get(key)
                 if key in saved and kept != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, kept, getattr(train_cfg, key))
                     setattr(train_cfg, key, kept)
