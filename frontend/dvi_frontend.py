@@ -35,6 +35,10 @@ KEYFRAME_FLOW_GRID_PX = 1.0
 training clips' spacing (1-4 grid pixels between frames)."""
 MOTION_ITERATIONS = 3  # flow-only updates (no geometry) the motion filter runs on (last keyframe, frame)
 SPATIAL_MAX_FLOW_GRID_PX = 4.0  # global graph: keyframes this close in induced flow get a spatial edge
+EDGE_CHUNK = 64
+"""Edges per update-operator pass. Each edge's all-pairs correlation volume is (h*w)^2 floats, 3.7 MB at
+320x192, so the global phase's graph in one pass held gigabytes (12.8 GB peak over the 1488 edges of the
+replayed MH_03 flight's first 60 s); the sliding window's graph fits in one chunk."""
 MAX_KEYFRAME_GAP_S = 0.5  # a keyframe at least this often: IMU preintegration weakens over long gaps
 
 
@@ -202,21 +206,10 @@ class DviFrontend:
             G = torch.cat([G, lie.inv(T_wc1)])
             disps = torch.cat([disps, torch.ones_like(disps)])
         coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
-        cfg = self.model.cfg
-        f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
-        f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
-        corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
         coords0 = coords_grid(self.h, self.w, coords1.dtype)
-        # the residual input: each edge's previous targets against the correspondences induced by the
-        # backend's new estimate (zero for an edge's first iteration)
-        prev = torch.stack([hidden[e].target if hidden[e].target is not None else coords1[k]
-                            for k, e in enumerate(edges)])
-        net = torch.stack([hidden[e].net for e in edges])
-        inp = torch.stack([by_frame[a].inp for a, _ in edges])
-        net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, motion_input(coords0, coords1, prev))
-        target = coords1 + delta.permute(0, 2, 3, 1)
-        for k, e in enumerate(edges):
-            hidden[e] = _EdgeState(net[k], target[k])
+        outs = [self._update_chunk(edges[k:k + EDGE_CHUNK], stereo[k:k + EDGE_CHUNK], coords1[k:k + EDGE_CHUNK],
+                                   coords0, hidden, by_frame) for k in range(0, len(edges), EDGE_CHUNK)]
+        target, w_r, w_f, w_u = (torch.cat(parts) for parts in zip(*outs))
         appearance = {}
         if feature_metric:
             for k in self.keyframes:
@@ -231,6 +224,25 @@ class DviFrontend:
             w_f[:, 0].numpy().astype(np.float32) if feature_metric else None, appearance,
             None if global_phase else w_u.numpy().astype(np.float32), global_phase=global_phase,
             jj_camera=np.array(stereo, np.int64) if any(stereo) else None)
+
+    def _update_chunk(self, edges, stereo, coords1, coords0, hidden, by_frame):
+        """One update-operator pass over ``edges`` (at most :data:`EDGE_CHUNK`), their GRU states and targets
+        stored in ``hidden``; returns (targets (E,h,w,2), w_r (E,2,h,w), w_f (E,1,h,w), w_u (E,))."""
+        cfg = self.model.cfg
+        f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
+        f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
+        corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
+        # the residual input: each edge's previous targets against the correspondences induced by the
+        # backend's new estimate (zero for an edge's first iteration)
+        prev = torch.stack([hidden[e].target if hidden[e].target is not None else coords1[k]
+                            for k, e in enumerate(edges)])
+        net = torch.stack([hidden[e].net for e in edges])
+        inp = torch.stack([by_frame[a].inp for a, _ in edges])
+        net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, motion_input(coords0, coords1, prev))
+        target = coords1 + delta.permute(0, 2, 3, 1)
+        for k, e in enumerate(edges):
+            hidden[e] = _EdgeState(net[k], target[k])
+        return target, w_r, w_f, w_u
 
     def _geometry(self, state: StatePayload) -> tuple[torch.Tensor, torch.Tensor]:
         """Camera-from-world poses (K,4,4) and inverse depths (K,h,w) of a state's keyframes."""

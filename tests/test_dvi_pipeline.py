@@ -191,6 +191,39 @@ def test_global_graph_links_revisited_places(sequence):
     assert packet.global_phase and len(packet.ii) == len(edges) and packet.imu_weight is None
 
 
+def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
+    """The update operator runs over the edges in chunks (memory); the packets and the GRU states carried
+    to the next iteration are those of one pass over every edge."""
+    import frontend.dvi_frontend as dvi_frontend
+    from dvi_common.payloads import Header, StatePayload
+
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    model = DVINet(TINY).eval()
+    T = np.stack([np.eye(4)] * 5)
+    T[:, 1, 3] = np.linspace(0.0, 0.4, 5)
+    state = StatePayload(Header("state", 0, 0.0), np.arange(5), np.arange(5) * 0.1, T, np.zeros((5, 3)),
+                         np.zeros((5, 3)), np.zeros((5, 3)), {i: np.full((6, 8), 0.5, np.float32) for i in range(5)})
+    runs = {}
+    for chunk in (1000, 3):
+        monkeypatch.setattr(dvi_frontend, "EDGE_CHUNK", chunk)
+        fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
+        for i in range(5):
+            fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+        runs[chunk] = [fe.iterate(state, it) for it in range(2)], fe
+    (one, fe1), (chunked, fe3) = runs[1000], runs[3]
+    assert len(one[0].ii) == 14 > 3  # 14 edges: five chunks of at most 3
+    for a, b in zip(one, chunked):
+        assert np.array_equal(a.ii, b.ii) and np.array_equal(a.jj, b.jj)
+        for x, y in ((a.target, b.target), (a.weight, b.weight), (a.feature_weight, b.feature_weight),
+                     (a.imu_weight, b.imu_weight)):
+            np.testing.assert_allclose(x, y, atol=1e-5)
+    assert set(fe1.hidden) == set(fe3.hidden)
+    for e in fe1.hidden:
+        torch.testing.assert_close(fe1.hidden[e].net, fe3.hidden[e].net, atol=1e-5, rtol=0)
+
+
 @pytest.fixture(scope="module")
 def stereo_sequence(tmp_path_factory):
     root = tmp_path_factory.mktemp("dvi_stereo")
