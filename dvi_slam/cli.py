@@ -397,7 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
-                        "(temporal + spatial edges, batch LM); writes global.tum")
+                        "(temporal + spatial edges, batch LM); writes global.tum. Its edges start from fresh GRU "
+                        "states: 6 or more (2 left the keyframes worse than the window, see the README)")
     r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu"], default=None,
                    help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | stereo-imu | stereo | "
                         "mono | rgbd | rgbd-imu")
