@@ -14,6 +14,7 @@ from dvi_common.synth.generator import SynthConfig
 from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, evaluate_clips
 from frontend.net.config import TINY_NET as TINY
 from frontend.net.model import DVINet
+from frontend.projective import coords_grid
 from frontend.train.dataset_source import DatasetClipSampler, sequence_folders
 from frontend.train.trainer import TrainConfig, Trainer
 
@@ -62,8 +63,8 @@ def test_the_trainers_flow_range_spaces_the_recorded_clips(recordings, tmp_path)
         flows = []
         for seed in range(4):
             c = tr.sampler.clip(seed)
-            grid = torch.stack(torch.meshgrid(torch.arange(8.0), torch.arange(6.0), indexing="xy"), -1)
-            flows.append(float(((c.coords_gt - grid).norm(dim=-1) * c.valid_gt).sum() / c.valid_gt.sum()))
+            flow = (c.coords_gt - coords_grid(*c.coords_gt.shape[1:3])).norm(dim=-1)
+            flows.append(float((flow * c.valid_gt).sum() / c.valid_gt.sum()))
         return np.mean(flows)
 
     assert mean_flow([0.2, 0.2]) < 0.5 * mean_flow([2.0, 2.0])

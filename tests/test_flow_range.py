@@ -10,6 +10,7 @@ import torch
 
 from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX
 from frontend.net.config import TINY_NET as TINY
+from frontend.projective import coords_grid
 from frontend.train.data import synthetic_clip
 from frontend.train.trainer import TrainConfig, Trainer, apply_overrides, train_config_from
 
@@ -28,10 +29,7 @@ def test_flow_range_is_parsed_and_checked():
 def _mean_flow(seed: int, flow_range) -> float:
     """Mean ground-truth flow (grid px) over the edges of a 3-frame synthetic clip."""
     c = synthetic_clip(seed, 64, 48, 3, 1, flow_range=flow_range)
-    h, w = c.coords_gt.shape[1:3]
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=c.coords_gt.dtype), torch.arange(w, dtype=c.coords_gt.dtype),
-                            indexing="ij")
-    flow = (c.coords_gt - torch.stack([xs, ys], -1)).norm(dim=-1)
+    flow = (c.coords_gt - coords_grid(*c.coords_gt.shape[1:3], c.coords_gt.dtype)).norm(dim=-1)
     return float(flow[c.valid_gt > 0].mean())
 
 

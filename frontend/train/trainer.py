@@ -237,17 +237,17 @@ class Trainer:
             ck = torch.load(ck_path, map_location="cpu", weights_only=False)
             net_cfg = net_config_from(ck["net_config"])
             saved = ck.get("train_config", {})
+            # runs from before the flow_range option drew their clips from the default range
+            saved = {**saved, "flow_range": tuple(saved.get("flow_range", CLIP_MEAN_FLOW_GRID_PX))}
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
                         "appearance_only", "flow_range"):  # what the run trains on: a resume keeps it
-                if key == "flow_range":  # runs from before the option drew their clips from the default range
-                    saved = {**saved, key: tuple(saved.get(key, CLIP_MEAN_FLOW_GRID_PX))}
-                kept = saved.get(key)
-                if key in saved and kept != getattr(train_cfg, key):
-                    log.warning("resume: keeping the run's %s=%s (asked for %s)", key, kept, getattr(train_cfg, key))
-                    setattr(train_cfg, key, kept)
+                if key in saved and saved[key] != getattr(train_cfg, key):
+                    log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
+                                getattr(train_cfg, key))
+                    setattr(train_cfg, key, saved[key])
             if "losses" in saved and saved["losses"] != asdict(train_cfg.losses):
                 # the loss weights are part of what the run optimises: a resume keeps them
                 log.warning("resume: keeping the run's loss weights %s (asked for %s)", saved["losses"],
