@@ -4,8 +4,11 @@ Also the median of each phase (clip generation, forward, backward, optimiser).
 
 Usage: python launch_scripts/bench_train_step.py [--config configs/train_cpu.yaml] [--steps 10]
        [--threads 2] [--stage 1] [--init-from CKPT] [--autocast off|bf16] [--resolution WxH]
-       [--out logs/bench_train_step.json]
-The first two steps (allocation warm-up) are excluded from the median.
+       [--out logs/bench_train_step.json] [--count-flops]
+The first two steps (allocation warm-up) are excluded from the median. ``--count-flops`` runs one more step
+under the torch profiler and reports the forward pass's floating-point operations (the profiler counts the
+convolutions and matrix products) and the host's matrix-product rate at the same thread count, which bound
+what any implementation of the same step can reach on that host.
 """
 
 from __future__ import annotations
@@ -26,6 +29,29 @@ from frontend.net.config import net_config_from
 from frontend.train.trainer import Trainer, load_config_file, train_config_from
 
 WARMUP_STEPS = 2
+MATMUL_SIZE = 1024  # square float32 product timed for the host's rate
+MATMUL_REPEATS = 20
+
+
+def forward_gflop(trainer: Trainer) -> float:
+    """GFLOP of one training step's forward pass as the torch profiler counts them (one extra step)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], with_flops=True) as prof:
+        trainer.train_step()
+        trainer.step += 1
+    return sum(e.flops for e in prof.key_averages()) / 1e9
+
+
+def matmul_gflops() -> float:
+    """The host's float32 rate (GFLOP/s) on a square matrix product at the current thread count."""
+    a = torch.randn(MATMUL_SIZE, MATMUL_SIZE)
+    b = torch.randn(MATMUL_SIZE, MATMUL_SIZE)
+    a @ b  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(MATMUL_REPEATS):
+        a @ b
+    return 2 * MATMUL_SIZE ** 3 * MATMUL_REPEATS / (time.perf_counter() - t0) / 1e9
 
 
 def main() -> None:
@@ -39,6 +65,8 @@ def main() -> None:
     ap.add_argument("--resolution", type=parse_resolution, default=None,
                     help="WxH clips instead of the config's size, e.g. 320x192")
     ap.add_argument("--out", default="logs/bench_train_step.json")
+    ap.add_argument("--count-flops", action="store_true",
+                    help="also count the forward pass's FLOPs (one profiled step) and time the host's matmul rate")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     net_d, train_d = load_config_file(args.config)
@@ -56,6 +84,7 @@ def main() -> None:
             tr.step += 1
             times.append(time.perf_counter() - t0)
             phases.append(dict(tr.phase_seconds))
+        flops = forward_gflop(tr) if args.count_flops else None
     steady = times[WARMUP_STEPS:]
     phase_median = {}
     for k in ("data", "forward", "backward", "optimiser"):
@@ -68,6 +97,12 @@ def main() -> None:
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
            "max_s": round(max(steady), 3), "phase_median_s": phase_median, "steps": len(steady),
            "date": time.strftime("%Y-%m-%d")}
+    if flops is not None:
+        rate = matmul_gflops()
+        res.update({"forward_gflop": round(flops, 1), "host_matmul_gflops": round(rate, 1),
+                    # backward costs about twice the forward (gradients of inputs and of weights)
+                    "step_gflop_estimate": round(3 * flops, 1),
+                    "seconds_at_matmul_rate": round(3 * flops / rate, 2)})
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps(res))
