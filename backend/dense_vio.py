@@ -24,7 +24,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from dvi_common.data.types import ImuNoise, PinholeCamera, Trajectory
 from dvi_common.errors import DataError
-from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
+from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, merge_edges
 
 from .dense_factor import DenseVisualFactor
 from .dense_visual import DEPTH_DAMPING, FM_BASIN_PX, EdgeData, grid_intrinsics, reduce_source
@@ -47,6 +47,7 @@ SOLVERS = ("lm", "isam2")  # the window: batch LM with marginal priors, or iSAM2
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
+MAX_GLOBAL_PART_BYTES = 4 << 30  # edge arrays buffered for one global iteration sent in parts (guards memory)
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
@@ -173,6 +174,7 @@ class DenseVioBackend:
         self.zero_motion_keyframes = 0  # keyframes that got a zero-motion update
         self._quiet_from: float | None = None  # start of the current run of still-looking keyframe pairs
         self.global_values: gtsam.Values | None = None  # the last global (VI-SLAM) solution
+        self._global_parts: list[DenseFactorPacketPayload] = []  # of the global iteration being received
 
     # ---------------------------------------------------------------------------------------- inputs
     def add_imu(self, t: float, gyro, accel) -> bool:
@@ -404,7 +406,12 @@ class DenseVioBackend:
                                   disp_obs=obs)
             else:
                 self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs, image_motion=packet.new_keyframe_flow)
-        if packet.global_phase:  # without edges: the request for every keyframe's state that opens the phase
+        if packet.global_phase:
+            if packet.more_parts:
+                return self._buffer_global_part(packet), poses
+            if self._global_parts:
+                packet, self._global_parts = merge_edges([*self._global_parts, packet]), []
+            # without edges: the request for every keyframe's state that opens the phase
             return (self.apply_global(packet) if len(packet.ii) else self.global_state(packet.header.stamp)), poses
         if len(packet.ii):
             return self.apply_packet(packet), poses
@@ -430,6 +437,18 @@ class DenseVioBackend:
     def global_state(self, stamp: float = 0.0) -> StatePayload:
         """Every keyframe (oldest first) at its current estimate, with inverse depths."""
         return self._state_of([self.archive[n] for n in sorted(self.archive)], self.all_values(), stamp)
+
+    def _buffer_global_part(self, packet: DenseFactorPacketPayload) -> StatePayload:
+        """Keep one part of a global iteration sent in parts (``more_parts``) until its last part; the answer
+        is an empty state (no keyframes)."""
+        self._check_packet(packet)
+        held = sum(p.target.nbytes + p.weight.nbytes for p in self._global_parts)
+        if held + packet.target.nbytes + packet.weight.nbytes > MAX_GLOBAL_PART_BYTES:
+            self._global_parts = []
+            raise DataError(f"a global iteration's parts exceed {MAX_GLOBAL_PART_BYTES >> 20} MiB; parts dropped")
+        self._global_parts.append(packet)
+        return StatePayload(Header("state", self.packets, packet.header.stamp), np.zeros(0, np.int64), np.zeros(0),
+                            np.zeros((0, 4, 4)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
 
     def apply_global(self, packet: DenseFactorPacketPayload) -> StatePayload:
         """One global (VI-SLAM) iteration: every keyframe's states, the first-keyframe priors, every IMU factor

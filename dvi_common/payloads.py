@@ -116,6 +116,9 @@ class DenseFactorPacketPayload:
             a batch solution over all keyframes instead of a window step.
         new_keyframe_flow: optional mean flow (1/8-grid pixels) of the new keyframe from the previous one, as
             the frontend's motion filter measured it (the backend's zero-motion test; None for the first).
+        more_parts: a global iteration too large for one message is sent in parts (:func:`split_edges`);
+            True on every part but the last. The backend answers each part with an empty state and solves
+            the iteration when the last one arrives (:func:`merge_edges`).
     """
 
     header: Header
@@ -135,3 +138,51 @@ class DenseFactorPacketPayload:
     global_phase: bool = False
     jj_camera: np.ndarray | None = None
     new_keyframe_flow: float | None = None
+    more_parts: bool = False
+
+
+_EDGE_FIELDS = ("ii", "jj", "target", "weight", "feature_weight", "imu_weight", "jj_camera")
+"""The fields of a :class:`DenseFactorPacketPayload` with one row per edge."""
+
+
+def split_edges(packet: DenseFactorPacketPayload, max_bytes: int) -> list[DenseFactorPacketPayload]:
+    """A global-phase packet as parts of whole edges, each part's edge arrays under ``max_bytes`` (at least
+    one edge per part); every part but the last has ``more_parts``. Appearance maps go with the first part.
+    A packet that already fits comes back as the only part."""
+    if not packet.global_phase:
+        raise ValueError("only a global-phase packet is sent in parts (a window packet opens keyframes)")
+    E = len(packet.ii)
+    per_edge = sum(np.asarray(a).nbytes for a in (getattr(packet, f) for f in _EDGE_FIELDS) if a is not None)
+    per_edge = per_edge / max(E, 1)
+    n = max(1, int(max_bytes // max(per_edge, 1)))
+    if E <= n:
+        return [packet]
+    parts = []
+    for start in range(0, E, n):
+        rows = slice(start, start + n)
+        edge = {f: (None if getattr(packet, f) is None else getattr(packet, f)[rows]) for f in _EDGE_FIELDS}
+        parts.append(DenseFactorPacketPayload(
+            header=packet.header, iteration=packet.iteration,
+            appearance=packet.appearance if start == 0 else {}, global_phase=True,
+            more_parts=start + n < E, **edge))
+    return parts
+
+
+def merge_edges(parts: list[DenseFactorPacketPayload]) -> DenseFactorPacketPayload:
+    """The inverse of :func:`split_edges`: one packet with every part's edges, in order (the last part's
+    header and iteration)."""
+    last = parts[-1]
+    if len(parts) == 1:
+        return last
+    edge = {}
+    for f in _EDGE_FIELDS:
+        arrays = [getattr(p, f) for p in parts]
+        present = [a is not None for a in arrays]
+        if any(present) and not all(present):
+            raise ValueError(f"the parts of one global iteration disagree on sending {f}")
+        edge[f] = np.concatenate(arrays) if all(present) else None
+    appearance = {}
+    for p in parts:
+        appearance.update(p.appearance)
+    return DenseFactorPacketPayload(header=last.header, iteration=last.iteration, appearance=appearance,
+                                    global_phase=True, more_parts=False, **edge)

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from dvi_common.data.types import PinholeCamera
-from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload
+from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, split_edges
+from dvi_common.transport.codec import DEFAULT_MAX_MESSAGE_BYTES
 
 from . import lie_torch as lie
 from .clip_solver import DISP_INIT, grid_intrinsics, grid_inverse_depth, motion_input
@@ -40,6 +41,9 @@ EDGE_CHUNK = 64
 320x192, so the global phase's graph in one pass held gigabytes (12.8 GB peak over the 1488 edges of the
 replayed MH_03 flight's first 60 s); the sliding window's graph fits in one chunk."""
 MAX_KEYFRAME_GAP_S = 0.5  # a keyframe at least this often: IMU preintegration weakens over long gaps
+GLOBAL_PART_BYTES = DEFAULT_MAX_MESSAGE_BYTES // 4
+"""Edge arrays per message of a global iteration (about 15 KB an edge at 320x192): a long flight's graph
+exceeds the transport's message limit in one packet, so it goes in parts well under the limit."""
 
 
 @dataclass
@@ -264,24 +268,25 @@ class DviFrontend:
             return sorted(edges)
         G, disps = self._geometry(state)
         pos = {int(f): k for k, f in enumerate(state.frame_indices)}
-        pairs = [(a, b) for i, a in enumerate(frames) for b in frames if abs(frames.index(b) - i) > r]
-        if pairs:
-            ii = torch.tensor([pos[a] for a, _ in pairs])
-            jj = torch.tensor([pos[b] for _, b in pairs])
+        grid = coords_grid(self.h, self.w, G.dtype)
+        # one source keyframe at a time: all pairs at once held n^2 projected grids (gigabytes for a long flight)
+        for i, a in enumerate(frames):
+            targets = [b for k, b in enumerate(frames) if abs(k - i) > r]
+            if not targets:
+                continue
+            jj = torch.tensor([pos[b] for b in targets])
+            ii = torch.full_like(jj, pos[a])
             coords, valid = projective_transform(G, disps, self.intr, ii, jj)
             inside = valid * ((coords[..., 0] >= 0) & (coords[..., 0] <= self.w - 1) & (coords[..., 1] >= 0)
                               & (coords[..., 1] <= self.h - 1)).to(valid.dtype)
-            flow = (coords - coords_grid(self.h, self.w, coords.dtype)).norm(dim=-1)
+            flow = (coords - grid).norm(dim=-1)
             frac = inside.mean((1, 2))
             dist = (flow * inside).sum((1, 2)) / inside.sum((1, 2)).clamp_min(1.0)
-            best: dict[int, list[tuple[float, int]]] = {}
-            for (a, b), d, fr in zip(pairs, dist.tolist(), frac.tolist()):
-                if fr >= 0.5 and d < self.cfg.spatial_max_flow:
-                    best.setdefault(a, []).append((d, b))
-            for a, cands in best.items():
-                for _, b in sorted(cands)[:self.cfg.spatial_per_keyframe]:
-                    edges.add((a, b))
-                    edges.add((b, a))
+            close = [(d, b) for b, d, fr in zip(targets, dist.tolist(), frac.tolist())
+                     if fr >= 0.5 and d < self.cfg.spatial_max_flow]
+            for _, b in sorted(close)[:self.cfg.spatial_per_keyframe]:
+                edges.add((a, b))
+                edges.add((b, a))
         return sorted(edges)
 
     def initial_depth(self) -> np.ndarray:
@@ -340,7 +345,10 @@ class DviFrontendSession:
             packet = self.fe.iterate_global(state, edges, it)
             if packet is None:
                 break
-            state = self._send(packet)
+            *parts, last = split_edges(packet, GLOBAL_PART_BYTES)
+            for part in parts:
+                self._send(part)  # answered with an empty state: the backend solves at the last part
+            state = self._send(last)
 
     def _initial_depth(self) -> np.ndarray:
         """A new keyframe starts at the median inverse depth of the newest keyframe (constant at the start)."""

@@ -76,7 +76,7 @@ class TrackedFeatures(_message.Message):
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., frame_index: _Optional[int] = ..., t: _Optional[float] = ..., is_keyframe: _Optional[bool] = ..., track_ids: _Optional[_Union[Array, _Mapping]] = ..., uv_left: _Optional[_Union[Array, _Mapping]] = ..., uv_right: _Optional[_Union[Array, _Mapping]] = ...) -> None: ...
 
 class DenseFactorPacket(_message.Message):
-    __slots__ = ("header", "iteration", "ii", "jj", "target", "weight", "feature_weight", "appearance", "imu_weight", "new_keyframe", "new_keyframe_t", "new_keyframe_depth", "pose_times", "observed_depth", "global_phase", "jj_camera", "new_keyframe_flow")
+    __slots__ = ("header", "iteration", "ii", "jj", "target", "weight", "feature_weight", "appearance", "imu_weight", "new_keyframe", "new_keyframe_t", "new_keyframe_depth", "pose_times", "observed_depth", "global_phase", "jj_camera", "new_keyframe_flow", "more_parts")
     class AppearanceEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +101,7 @@ class DenseFactorPacket(_message.Message):
     GLOBAL_PHASE_FIELD_NUMBER: _ClassVar[int]
     JJ_CAMERA_FIELD_NUMBER: _ClassVar[int]
     NEW_KEYFRAME_FLOW_FIELD_NUMBER: _ClassVar[int]
+    MORE_PARTS_FIELD_NUMBER: _ClassVar[int]
     header: Header
     iteration: int
     ii: Array
@@ -118,7 +119,8 @@ class DenseFactorPacket(_message.Message):
     global_phase: bool
     jj_camera: Array
     new_keyframe_flow: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., iteration: _Optional[int] = ..., ii: _Optional[_Union[Array, _Mapping]] = ..., jj: _Optional[_Union[Array, _Mapping]] = ..., target: _Optional[_Union[Array, _Mapping]] = ..., weight: _Optional[_Union[Array, _Mapping]] = ..., feature_weight: _Optional[_Union[Array, _Mapping]] = ..., appearance: _Optional[_Mapping[int, Array]] = ..., imu_weight: _Optional[_Union[Array, _Mapping]] = ..., new_keyframe: _Optional[int] = ..., new_keyframe_t: _Optional[float] = ..., new_keyframe_depth: _Optional[_Union[Array, _Mapping]] = ..., pose_times: _Optional[_Union[Array, _Mapping]] = ..., observed_depth: _Optional[_Union[Array, _Mapping]] = ..., global_phase: _Optional[bool] = ..., jj_camera: _Optional[_Union[Array, _Mapping]] = ..., new_keyframe_flow: _Optional[float] = ...) -> None: ...
+    more_parts: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., iteration: _Optional[int] = ..., ii: _Optional[_Union[Array, _Mapping]] = ..., jj: _Optional[_Union[Array, _Mapping]] = ..., target: _Optional[_Union[Array, _Mapping]] = ..., weight: _Optional[_Union[Array, _Mapping]] = ..., feature_weight: _Optional[_Union[Array, _Mapping]] = ..., appearance: _Optional[_Mapping[int, Array]] = ..., imu_weight: _Optional[_Union[Array, _Mapping]] = ..., new_keyframe: _Optional[int] = ..., new_keyframe_t: _Optional[float] = ..., new_keyframe_depth: _Optional[_Union[Array, _Mapping]] = ..., pose_times: _Optional[_Union[Array, _Mapping]] = ..., observed_depth: _Optional[_Union[Array, _Mapping]] = ..., global_phase: _Optional[bool] = ..., jj_camera: _Optional[_Union[Array, _Mapping]] = ..., new_keyframe_flow: _Optional[float] = ..., more_parts: _Optional[bool] = ...) -> None: ...
 
 class State(_message.Message):
     __slots__ = ("header", "frame_indices", "times", "T_wb", "velocities", "gyro_bias", "accel_bias", "depths")

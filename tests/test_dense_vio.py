@@ -220,6 +220,28 @@ def test_global_phase_refines_every_keyframe_in_batch():
     assert np.allclose(state.T_wb, glob.T)
 
 
+def test_global_parts_are_held_to_the_last_and_bounded(monkeypatch):
+    import backend.dense_vio as dense_vio
+    from dvi_common.errors import DataError
+
+    w = _World()
+    be, _ = _run(w, window=5)
+    rng = np.random.default_rng(5)
+    frames = list(range(len(w.times)))
+    pk = w.packet(frames, rng, seq=1000)
+    pk.global_phase = pk.more_parts = True
+    state, _ = be.handle(pk)
+    assert len(state.frame_indices) == 0 and be.global_trajectory() is None  # held, not solved
+    monkeypatch.setattr(dense_vio, "MAX_GLOBAL_PART_BYTES", 2 * (pk.target.nbytes + pk.weight.nbytes) - 1)
+    with pytest.raises(DataError, match="parts exceed"):
+        be.handle(pk)
+    assert be._global_parts == []  # dropped: the next iteration starts afresh
+    last = w.packet(frames, rng, seq=1001)
+    last.global_phase = True
+    state, _ = be.handle(last)
+    assert len(state.frame_indices) == len(frames) and be.global_trajectory() is not None
+
+
 def test_visual_only_stereo_recovers_metric_scale():
     """No IMU, no depth sensor: stereo edges (left -> right of each keyframe, the rig's baseline) give the
     scale that a mono window cannot have."""

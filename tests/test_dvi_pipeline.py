@@ -191,6 +191,32 @@ def test_global_graph_links_revisited_places(sequence):
     assert packet.global_phase and len(packet.ii) == len(edges) and packet.imu_weight is None
 
 
+def test_global_iteration_in_parts_solves_as_one_packet(sequence, tmp_path, monkeypatch):
+    """A global iteration too large for one message goes in parts (here one edge each); the backend, answering
+    each part with an empty state, solves the same problem as from one packet."""
+    import frontend.dvi_frontend as dvi_frontend
+    from dvi_common import payloads
+
+    seq_dir, weights = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    sizes = []
+
+    def spy(packet, max_bytes):
+        parts = payloads.split_edges(packet, max_bytes)
+        sizes.append(len(parts))
+        return parts
+
+    monkeypatch.setattr(dvi_frontend, "split_edges", spy)
+    run_dvi_sequential(seq, tmp_path / "whole", str(weights), window=4, iterations=1, max_frames=30,
+                       global_iterations=2)
+    monkeypatch.setattr(dvi_frontend, "GLOBAL_PART_BYTES", 1)
+    run_dvi_sequential(seq, tmp_path / "parts", str(weights), window=4, iterations=1, max_frames=30,
+                       global_iterations=2)
+    assert sizes[:2] == [1, 1] and len(sizes) == 4 and sizes[2] == sizes[3] > 2, sizes  # one edge per part
+    a, b = read_tum(tmp_path / "whole" / "global.tum"), read_tum(tmp_path / "parts" / "global.tum")
+    assert len(a.t) == len(b.t) > 2 and np.allclose(a.T, b.T, atol=1e-9)
+
+
 def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
     """The update operator runs over the edges in chunks (memory); the packets and the GRU states carried
     to the next iteration are those of one pass over every edge."""

@@ -22,6 +22,8 @@ from dvi_common.payloads import (
     StatePayload,
     StatusPayload,
     TrackedFeaturesPayload,
+    merge_edges,
+    split_edges,
 )
 from dvi_common.transport import codec
 from dvi_common.transport.arrays import WIRE_DTYPES
@@ -71,10 +73,12 @@ def sample_payloads(rng: np.random.Generator) -> list:
         DenseFactorPacketPayload(_header("factors"), 2, np.array([0, 5]), np.array([5, 0]),
                                  rng.normal(size=(2, h, w, 2)).astype(np.float32),
                                  rng.random((2, h, w, 2)).astype(np.float32), global_phase=True,
-                                 jj_camera=np.array([1, 0], np.int64)),
+                                 jj_camera=np.array([1, 0], np.int64), more_parts=True),
         StatePayload(_header("state"), np.array([3, 4], np.int64), np.array([0.1, 0.2]),
                      np.stack([np.eye(4), np.eye(4)]), rng.normal(size=(2, 3)), rng.normal(size=(2, 3)),
                      rng.normal(size=(2, 3)), depths={3: rng.random((4, 5)), -1: np.full((4, 5), np.nan)}),
+        StatePayload(_header("state"), np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)), np.zeros((0, 3)),
+                     np.zeros((0, 3)), np.zeros((0, 3))),  # the answer to a part of a global iteration
         StatusPayload(_header("status", seq=2**64 - 1), "backend", "error", "solver diverged: ü"),
     ]
 
@@ -207,6 +211,34 @@ def test_new_keyframe_flow_is_checked(flow, keyframe, reason):
                                  new_keyframe_depth=None if keyframe is None else np.ones((h, w), np.float32))
     with pytest.raises(InvalidPayload, match=reason):
         codec.encode(p)
+
+
+def test_global_packet_splits_into_parts_that_fit_and_merge_back():
+    rng = np.random.default_rng(5)
+    E, h, w = 7, 4, 5
+    p = DenseFactorPacketPayload(_header("factors"), 3, np.arange(E), np.arange(E)[::-1].copy(),
+                                 rng.normal(size=(E, h, w, 2)).astype(np.float32),
+                                 rng.random((E, h, w, 2)).astype(np.float32),
+                                 appearance={2: np.ones((4, 8, 10), np.float32)}, global_phase=True,
+                                 jj_camera=rng.integers(0, 2, E))
+    per_edge = 8 + 8 + 8 + 2 * h * w * 2 * 4  # ii, jj, jj_camera, target, weight
+    parts = split_edges(p, int(2.5 * per_edge))  # two edges a part
+    assert [len(q.ii) for q in parts] == [2, 2, 2, 1]
+    assert [q.more_parts for q in parts] == [True, True, True, False]
+    assert list(parts[0].appearance) == [2] and not any(q.appearance for q in parts[1:])
+    decoded = [codec.decode(DenseFactorPacketPayload, codec.encode(q)) for q in parts]  # each part is a valid message on its own
+    whole = merge_edges(decoded)
+    assert not whole.more_parts and whole.global_phase and whole.iteration == 3
+    for name in ("ii", "jj", "target", "weight", "jj_camera"):
+        np.testing.assert_array_equal(getattr(whole, name), getattr(p, name))
+    assert whole.feature_weight is None and whole.imu_weight is None
+    np.testing.assert_array_equal(whole.appearance[2], p.appearance[2])
+    assert split_edges(p, 10 ** 9) == [p]  # fits: sent as it is
+    assert [len(q.ii) for q in split_edges(p, 1)] == [1] * E  # at least one edge a part
+    with pytest.raises(ValueError, match="global-phase"):
+        split_edges(dataclasses.replace(p, global_phase=False), per_edge)
+    with pytest.raises(InvalidPayload, match="more_parts belongs to the global phase"):
+        codec.encode(dataclasses.replace(p, global_phase=False, more_parts=True))
 
 
 def test_encode_rejects_oversized_and_unknown_types():

@@ -236,6 +236,7 @@ def _factors_to(p: DenseFactorPacketPayload, m: dvi_pb2.DenseFactorPacket) -> No
         array_to_proto(p.jj_camera, m.jj_camera)
     if p.new_keyframe_flow is not None:
         m.new_keyframe_flow = float(p.new_keyframe_flow)
+    m.more_parts = bool(p.more_parts)
 
 
 def _factors_check(p: DenseFactorPacketPayload) -> None:
@@ -248,6 +249,8 @@ def _factors_check(p: DenseFactorPacketPayload) -> None:
         "new_keyframe_depth": (p.new_keyframe_depth, ("h", "w")), "pose_times": (p.pose_times, ("F",)),
         "observed_depth": (p.observed_depth, ("h", "w")), "jj_camera": (p.jj_camera, ("E",)),
     })
+    if p.more_parts and not p.global_phase:
+        raise InvalidPayload("more_parts belongs to the global phase")
     if p.observed_depth is not None and p.new_keyframe is None:
         raise InvalidPayload("observed_depth belongs to a new keyframe")
     if (p.new_keyframe is None) != (p.new_keyframe_depth is None):
@@ -284,6 +287,7 @@ def _factors_from(m: dvi_pb2.DenseFactorPacket) -> DenseFactorPacketPayload:
         global_phase=bool(m.global_phase),
         jj_camera=_optional(m, "jj_camera"),
         new_keyframe_flow=float(m.new_keyframe_flow) if m.HasField("new_keyframe_flow") else None,
+        more_parts=bool(m.more_parts),
     )
     _factors_check(p)
     return p
