@@ -32,6 +32,7 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
     out = Path(out_dir)
     be = DenseVioBackend(camera, imu_noise, imu_rate_hz, config, right_camera=right_camera, solver=solver)
     life = Lifecycle(transport, PROCESS, upstream=UPSTREAM, idle_timeout_s=idle_timeout_s)
+    be.heartbeat = life.heartbeat  # a long global solve keeps the frontend's wait for its answer alive
     factors = transport.subscribe(TOPIC_FACTORS)
     imu = transport.subscribe(TOPIC_IMU)
     writer = TumWriter(out / TRAJECTORY_FILE)

@@ -16,6 +16,7 @@ re-linearised factor would count the same measurements twice.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -27,7 +28,7 @@ from dvi_common.errors import DataError
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, merge_edges
 
 from .dense_factor import DenseVisualFactor
-from .dense_visual import DEPTH_DAMPING, FM_BASIN_PX, EdgeData, grid_intrinsics, reduce_source
+from .dense_visual import DEPTH_DAMPING, FM_BASIN_PX, GRID_STRIDE, EdgeData, grid_intrinsics, reduce_source
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
 from .priors import pose_prior
@@ -175,6 +176,7 @@ class DenseVioBackend:
         self._quiet_from: float | None = None  # start of the current run of still-looking keyframe pairs
         self.global_values: gtsam.Values | None = None  # the last global (VI-SLAM) solution
         self._global_parts: list[DenseFactorPacketPayload] = []  # of the global iteration being received
+        self.heartbeat: Callable[[], None] | None = None  # called during the global solve (a process says it works)
 
     # ---------------------------------------------------------------------------------------- inputs
     def add_imu(self, t: float, gyro, accel) -> bool:
@@ -199,6 +201,8 @@ class DenseVioBackend:
         disp = np.asarray(disp, dtype=float)
         if disp.ndim != 2 or not np.all(np.isfinite(disp)) or np.any(disp <= 0):
             raise DataError(f"keyframe {frame}: inverse depth must be a finite positive (h,w) map")
+        if not np.isfinite(t):
+            raise DataError(f"keyframe {frame}: time {t} is not finite")
         if frame in self.by_frame or (self.active and t <= self._latest().t):
             raise DataError(f"keyframe {frame} at t={t:.6f} is not after the previous keyframe")
         n = self._count
@@ -348,9 +352,22 @@ class DenseVioBackend:
         if packet.target.shape != (E, h, w, 2) or packet.weight.shape != (E, h, w, 2):
             raise DataError(f"factor packet: targets/weights must be ({E},{h},{w},2), got "
                             f"{packet.target.shape} / {packet.weight.shape}")
-        for arr in (packet.target, packet.weight):
-            if not np.all(np.isfinite(arr)):
+        for arr in (packet.target, packet.weight, packet.feature_weight):
+            if arr is not None and not np.all(np.isfinite(arr)):
                 raise DataError("factor packet: non-finite targets or weights")
+        if packet.feature_weight is not None and np.shape(packet.feature_weight)[:3] != (E, h, w):
+            raise DataError(f"factor packet: feature weights must be ({E},{h},{w}), got "
+                            f"{np.shape(packet.feature_weight)}")
+        channels = {kf.appearance.shape[0] for kf in self.active.values() if kf.appearance is not None}
+        channels |= {np.shape(app)[0] for app in packet.appearance.values() if np.ndim(app) == 3}
+        if len(channels) > 1:
+            raise DataError(f"factor packet: appearance maps with {sorted(channels)} channels (one count expected)")
+        for k, app in packet.appearance.items():
+            if np.ndim(app) != 3 or np.shape(app)[1:] != (h * GRID_STRIDE, w * GRID_STRIDE):
+                raise DataError(f"factor packet: appearance of keyframe {k} must be (C,{h * GRID_STRIDE},"
+                                f"{w * GRID_STRIDE}), got {np.shape(app)}")
+            if not np.all(np.isfinite(app)):
+                raise DataError(f"factor packet: non-finite appearance features of keyframe {k}")
         return h, w
 
     def _edge_cameras(self, packet: DenseFactorPacketPayload, E: int) -> np.ndarray:
@@ -470,17 +487,20 @@ class DenseVioBackend:
         for f in [*self.first_priors.values(), *self.imu_factors.values(), *self.zero_motion_factors.values()]:
             graph.add(f)
         dense = {}
+        beat = self.heartbeat or (lambda: None)
         for n, es in edges.items():
             f = self._dense_factor(self.archive[n], es, packet, None, cams, T_wb, T_cw, {}, by_frame)
             if (gf := f.factor()) is not None:
                 graph.add(gf)
                 dense[n] = f
+            beat()
         if not self.inertial:  # keep every pose determined even if some keyframe has no edge
             for n in self.archive:
                 if n != min(self.archive):
                     graph.add(_pose_prior(n, values.atPose3(X(n)), WEAK_POSE_SIGMA))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(GLOBAL_LM_ITERATIONS)
+        params.iterationHook = lambda *_: beat()
         self.global_values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         for n, f in dense.items():
             self.archive[n].disp = f.depth_update(self.global_values, self.archive[n].disp)

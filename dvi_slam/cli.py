@@ -276,13 +276,24 @@ def _run_dvi(args: argparse.Namespace) -> int:
     """``run --system dvi``: the learned frontend + dense GTSAM backend (mono + IMU)."""
     from dvi_common.data.open import open_sequence
 
+    from frontend.net.model import ENCODER_STRIDE
+    from frontend.onnx_runtime import ENCODER_FILE, UPDATE_FILE
+
     from .dvi_run import check_sensors, load_network, resolve_precision, run_dvi_sequential
+    from .resolution import stride_error
     from .run import RunFailed, RunOptions, evaluate_run, launch
 
     precision = resolve_precision(args.precision, args.onnx)  # before any process starts; metrics record it
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
     resolution = args.resolution or dvi_run_resolution(train_cfg.get("width", DVI_RESOLUTION[0]),
                                                        train_cfg.get("height", DVI_RESOLUTION[1]))
+    if bad_size := stride_error(resolution, ENCODER_STRIDE):
+        raise DataError(f"run: {bad_size}")
+    if args.onnx:  # checked before any process starts
+        missing = [f for f in (ENCODER_FILE, UPDATE_FILE) if not (Path(args.onnx) / f).is_file()]
+        if missing:
+            raise DataError(f"--onnx {args.onnx}: no {' or '.join(missing)} there (write them with dvi-slam "
+                            "export-onnx)")
     seq = open_sequence(args.dataset, stereo=args.sensors.startswith("stereo"), resolution=resolution)
     check_sensors(seq, args.sensors, args.dataset)
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):

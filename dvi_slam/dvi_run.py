@@ -118,7 +118,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
-    from dvi_common.pipeline.player import imu_index_after
+    from dvi_common.pipeline.player import frames_within_imu, imu_index_after
     from dvi_common.transport import codec
     from frontend.dvi_frontend import DviFrontend, DviFrontendSession
 
@@ -135,6 +135,8 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     t0 = time.time()
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
+    if inertial:
+        n = frames_within_imu(seq, n)
     with TumWriter(out / "trajectory.tum") as writer:
         def exchange(packet):
             nonlocal k_imu
@@ -150,7 +152,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
             return codec.decode(StatePayload, codec.encode(state))
 
         session = DviFrontendSession(fe, exchange)
-        keyframes = 0
+        keyframes = no_depth = 0
         for i in range(n):
             t = float(seq.frame_times[i])
             try:
@@ -158,10 +160,14 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
             except DataError as exc:
                 log.error("skipping frame %d: %s", i, exc)
                 continue
-            if rgbd and f.depth is None:
-                raise DataError(f"frame {i} has no depth map (--sensors {sensors} needs RGB-D data)", seq.name)
+            if rgbd and f.depth is None:  # as the frontend process does: an unmatched frame is skipped
+                log.error("skipping frame %d: no depth map matched to it (--sensors %s)", i, sensors)
+                no_depth += 1
+                continue
             keyframes += session.add_frame(i, t, f.images[cam.name], f.depth if rgbd else None,
                                            f.images.get(right.name) if stereo else None)
+        if rgbd and no_depth == n:
+            raise DataError(f"no frame has a depth map (--sensors {sensors} needs RGB-D data)", seq.name)
         session.finish()
         for t, T in be.flush():
             writer.write(t, T)

@@ -141,7 +141,8 @@ def main_player(argv=None) -> int:
         # frontend's packets (a few per keyframe), so only the frontend paces the player there
         consumers = ("frontend", "backend") if imu_topic_subs and args.system == "classic" else ("frontend",)
         return {"frames": play(seq, transport, realtime=args.realtime, max_frames=args.max_frames, expect=expect,
-                               consumers=consumers, idle_timeout_s=args.idle_timeout)}
+                               consumers=consumers, idle_timeout_s=args.idle_timeout,
+                               inertial=args.sensors.endswith("imu"))}
 
     return _main("player", argv, build, run)
 

@@ -167,7 +167,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     from backend.classic_vio import ClassicVioBackend
     from dvi_common.data.types import Frame
     from dvi_common.payloads import CameraFramePayload, Header
-    from dvi_common.pipeline.player import TRAILING_IMU_S, imu_index_after
+    from dvi_common.pipeline.player import TRAILING_IMU_S, frames_within_imu, imu_index_after
     from dvi_common.transport import codec
     from frontend.classic import ClassicFrontend
 
@@ -178,7 +178,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
                            config=classic_config(opt.zero_motion))
     t0 = time.time()
     k_imu = 0
-    n = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
+    n = frames_within_imu(seq, len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq)))
     with TumWriter(out / TRAJECTORY_FILE) as writer:
         def emit(_returned) -> None:
             writer.write_estimates(be.pop_new_estimates())

@@ -127,6 +127,8 @@ class DviFrontend:
             if im is None or im.shape != (self.camera.height, self.camera.width):
                 raise ValueError(f"frame {frame}: image {None if im is None else im.shape} does not match the "
                                  f"camera {self.camera.height}x{self.camera.width}")
+            if im.dtype != np.uint8:  # scaled by 1/255 below: another depth would be silently wrong
+                raise ValueError(f"frame {frame}: images must be 8-bit grey (uint8), got {im.dtype}")
         x = torch.from_numpy(np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images]))[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
@@ -187,18 +189,19 @@ class DviFrontend:
 
     @torch.no_grad()
     def iterate_global(self, state: StatePayload, edges: list[tuple[int, int]],
-                       iteration: int = 0) -> DenseFactorPacketPayload | None:
+                       iteration: int = 0, on_chunk=None) -> DenseFactorPacketPayload | None:
         """One network iteration over ``edges`` (frame pairs) of every keyframe at the global estimate; the
-        GRU states of these edges persist across global iterations (fresh from the source's context)."""
+        GRU states of these edges persist across global iterations (fresh from the source's context).
+        ``on_chunk()`` is called after each chunk of edges (a long flight's pass takes minutes)."""
         if not edges:
             return None
         for e in edges:
             if e not in self.global_hidden:
                 self.global_hidden[e] = _EdgeState(self.archive[e[0]].net0.clone())
         return self._run_edges(state, edges, self.global_hidden, self.archive, iteration, feature_metric=False,
-                               global_phase=True)
+                               global_phase=True, on_chunk=on_chunk)
 
-    def _run_edges(self, state, edges, hidden, by_frame, iteration, feature_metric, global_phase):
+    def _run_edges(self, state, edges, hidden, by_frame, iteration, feature_metric, global_phase, on_chunk=None):
         index = {int(f): k for k, f in enumerate(state.frame_indices)}
         K = len(index)
         stereo = [a == b for a, b in edges]  # (i, i): left i -> right i
@@ -211,8 +214,12 @@ class DviFrontend:
             disps = torch.cat([disps, torch.ones_like(disps)])
         coords1, _ = projective_transform(G, disps, self.intr, ii, jj)
         coords0 = coords_grid(self.h, self.w, coords1.dtype)
-        outs = [self._update_chunk(edges[k:k + EDGE_CHUNK], stereo[k:k + EDGE_CHUNK], coords1[k:k + EDGE_CHUNK],
-                                   coords0, hidden, by_frame) for k in range(0, len(edges), EDGE_CHUNK)]
+        outs = []
+        for k in range(0, len(edges), EDGE_CHUNK):
+            outs.append(self._update_chunk(edges[k:k + EDGE_CHUNK], stereo[k:k + EDGE_CHUNK],
+                                           coords1[k:k + EDGE_CHUNK], coords0, hidden, by_frame))
+            if on_chunk is not None:
+                on_chunk()
         target, w_r, w_f, w_u = (torch.cat(parts) for parts in zip(*outs))
         appearance = {}
         if feature_metric:
@@ -303,17 +310,28 @@ class DviFrontendSession:
     network iteration.
     """
 
-    def __init__(self, frontend: DviFrontend, exchange):
+    def __init__(self, frontend: DviFrontend, exchange, heartbeat=None):
+        """``heartbeat()``, if given, is called during the global phase's long network passes (a process
+        tells its peers it is working)."""
         self.fe = frontend
         self.exchange = exchange
+        self.heartbeat = heartbeat
         self.pending: list[float] = []
         self.state: StatePayload | None = None
         self.sent = 0
+        self.t_last = -np.inf  # time of the last frame taken
+        self.skipped = 0  # frames refused for their time stamp
 
     def add_frame(self, frame: int, t: float, image: np.ndarray, depth: np.ndarray | None = None,
                   right_image: np.ndarray | None = None) -> bool:
         """Process one frame (``depth``: (H,W) metres from an RGB-D sensor; ``right_image``: the stereo rig's
-        right image); True if it became a keyframe."""
+        right image); True if it became a keyframe. A frame whose time is not finite or not after the last
+        frame's is skipped (logged): the backend's keyframes and pose times must increase."""
+        if not (np.isfinite(t) and t > self.t_last):
+            log.error("frame %d skipped: its time %r is not after the last frame's (%r)", frame, t, self.t_last)
+            self.skipped += 1
+            return False
+        self.t_last = float(t)
         if not self.fe.add_frame(frame, t, image, right_image):
             self.pending.append(float(t))
             return False
@@ -342,7 +360,7 @@ class DviFrontendSession:
         log.info("global phase: %d keyframes, %d edges, %d iterations", len(state.frame_indices), len(edges),
                  self.fe.cfg.global_iterations)
         for it in range(self.fe.cfg.global_iterations):
-            packet = self.fe.iterate_global(state, edges, it)
+            packet = self.fe.iterate_global(state, edges, it, on_chunk=self.heartbeat)
             if packet is None:
                 break
             *parts, last = split_edges(packet, GLOBAL_PART_BYTES)

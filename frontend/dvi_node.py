@@ -44,6 +44,8 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
             st = states.recv(timeout=life.poll_s)
             if st is None:
                 life.check_downstream()
+                # a backend that says it is working (a long global solve) gets the timeout from then on
+                t_end = max(t_end, life.heard.get(DOWNSTREAM, float("-inf")) + state_timeout_s)
                 continue
             if st.header.seq == packet.header.seq:
                 return st
@@ -51,7 +53,7 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
         raise DownstreamFailure(f"no state from the backend for packet {packet.header.seq} within "
                                 f"{state_timeout_s:.0f} s")
 
-    session = DviFrontendSession(fe, exchange)
+    session = DviFrontendSession(fe, exchange, heartbeat=life.heartbeat)
     done = keyframes = 0
     with stage(life, lambda: done, frames, states):
         for msg in upstream_messages(life, frames, lambda: done):
@@ -68,6 +70,7 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
                                                msg.images.get(right_camera.name) if right_camera else None)
             done += 1
             life.report_progress(done)
+        life.report_progress(done, force=True)  # every frame handled: the player need not wait out the global phase
         session.finish()
         life.announce(FINISHED, session.sent)
         life.wait_drained(session.sent)

@@ -174,6 +174,26 @@ def test_imu_weight_rebuilds_factors_and_bad_input_is_refused():
     bad.weight[0, 0, 0, 0] = np.inf
     with pytest.raises(DataError, match="non-finite"):
         be.apply_packet(bad)
+    with pytest.raises(DataError, match="not finite"):
+        be.add_keyframe(2, float("nan"), w.disp[2])
+    h, w_ = w.disp[0].shape
+    bad = w.packet([0, 1], np.random.default_rng(1))
+    bad.feature_weight = np.full((len(bad.ii), h, w_), np.nan, np.float32)
+    with pytest.raises(DataError, match="non-finite"):
+        be.apply_packet(bad)
+    bad.feature_weight = np.ones((len(bad.ii), h + 1, w_), np.float32)
+    with pytest.raises(DataError, match="feature weights must be"):
+        be.apply_packet(bad)
+    bad.feature_weight = None
+    bad.appearance = {1: np.zeros((4, h * 8, w_ * 8 + 1), np.float32)}
+    with pytest.raises(DataError, match="appearance of keyframe 1 must be"):
+        be.apply_packet(bad)
+    bad.appearance = {0: np.zeros((4, h * 8, w_ * 8), np.float32), 1: np.zeros((3, h * 8, w_ * 8), np.float32)}
+    with pytest.raises(DataError, match="channels"):
+        be.apply_packet(bad)
+    bad.appearance = {1: np.full((4, h * 8, w_ * 8), np.inf, np.float32)}
+    with pytest.raises(DataError, match="non-finite appearance"):
+        be.apply_packet(bad)
     assert not be.add_imu(w.times[1], [np.nan, 0, 0], [0, 0, 9.8])
 
 
@@ -208,11 +228,14 @@ def test_global_phase_refines_every_keyframe_in_batch():
     assert list(state.frame_indices) == list(range(len(w.times)))  # marginalised keyframes included
     rng = np.random.default_rng(5)
     frames = list(range(len(w.times)))
+    beats = []
+    be.heartbeat = lambda: beats.append(1)
     for it in range(3):
         pk = w.packet(frames, rng, seq=1000 + it)
         pk.global_phase = True
         state, poses = be.handle(pk)
         assert poses == []
+    assert len(beats) > 3 * len(frames)  # per source factor and per LM iteration (gtsam's iteration hook)
     glob = be.global_trajectory()
     err = np.linalg.norm(glob.T[:, :3, 3] - w.T_wb[:, :3, 3], axis=1)
     rmse = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731

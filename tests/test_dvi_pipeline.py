@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import pytest
 import torch
 
 from dvi_common.data.open import open_sequence
+from dvi_common.errors import DataError
 from dvi_common.synth.asl_writer import write_asl
 from dvi_common.synth.generator import SynthConfig
 from dvi_common.trajectory_io import read_tum
@@ -61,6 +63,27 @@ def test_frontend_graph_edges_and_forgetting(sequence):
         fe.add_frame(9, 9.0, np.zeros((10, 10), np.uint8))
 
 
+def test_session_skips_frames_with_bad_times_and_refuses_other_depths(sequence):
+    from backend.dense_vio import DenseVioBackend
+    from frontend.dvi_frontend import DviFrontendSession
+
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    fe = DviFrontend(DVINet(TINY).eval(), seq.camera, DviFrontendConfig(keyframe_flow=0.0, iterations=1))
+    be = DenseVioBackend(seq.camera, None)  # visual-only: no IMU to feed
+    session = DviFrontendSession(fe, lambda packet: be.handle(packet)[0])
+    image = lambda i: seq.frame(i).images[seq.camera.name]  # noqa: E731
+    assert not session.add_frame(0, float("nan"), image(0))  # skipped, nothing sent
+    assert session.sent == 0 and not fe.keyframes
+    assert session.add_frame(1, 0.1, image(1)) and session.add_frame(2, 0.2, image(2))
+    assert not session.add_frame(3, 0.2, image(3)) and not session.add_frame(4, 0.15, image(4))  # not after 0.2
+    assert session.skipped == 3 and [k.frame for k in fe.keyframes] == [1, 2]
+    assert session.add_frame(5, 0.3, image(5))  # the run goes on
+    with pytest.raises(ValueError, match="uint8"):
+        fe.add_frame(6, 0.4, image(6).astype(np.uint16) * 256)
+
+
 def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
     seq_dir, weights = sequence
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--out",
@@ -71,6 +94,12 @@ def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):
                         str(tmp_path / "y"), "--sequential", "--sensors", "rgbd"], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 2 and "stereo-imu or mono-imu" in r.stderr
+    for extra, why in ((["--resolution", "60x44"], "multiple of 8"),
+                       (["--onnx", str(tmp_path / "no_such_export")], "export-onnx")):
+        r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "run", str(seq_dir), "--system", "dvi", "--out",
+                            str(tmp_path / "z"), "--weights", str(weights), "--sequential", *extra],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and why in r.stderr, r.stderr
 
 
 def _cli_run(seq_dir, weights, out, *extra):
@@ -108,6 +137,39 @@ def test_other_sensor_setups_run(sequence, tmp_path, sensors):
     run_dvi_sequential(seq, tmp_path / sensors, str(weights), window=4, iterations=1, max_frames=12, sensors=sensors)
     traj = read_tum(tmp_path / sensors / "trajectory.tum")
     assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
+
+
+def test_rgbd_frames_without_depth_are_skipped(sequence, tmp_path):
+    seq_dir, weights = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    frame = seq.frame
+
+    def unmatched(i, keep=frame):  # frame 3's depth map missing, as a TUM recording's unmatched frame
+        f = keep(i)
+        if i == 3:
+            f.depth = None
+        return f
+
+    seq.frame = unmatched
+    run_dvi_sequential(seq, tmp_path / "rgbd", str(weights), window=4, iterations=1, max_frames=8, sensors="rgbd")
+    traj = read_tum(tmp_path / "rgbd" / "trajectory.tum")
+    assert np.allclose(traj.t, np.delete(seq.frame_times[:8], 3))  # every other frame has its pose
+    seq.frame = lambda i: dataclasses.replace(frame(i), depth=None)
+    with pytest.raises(DataError, match="no frame has a depth map"):
+        run_dvi_sequential(seq, tmp_path / "none", str(weights), window=4, iterations=1, max_frames=4,
+                           sensors="rgbd")
+
+
+def test_frames_after_the_imu_ends_are_left_out(sequence, tmp_path, caplog):
+    seq_dir, weights = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    keep = seq.imu.t <= float(seq.frame_times[9]) + 1e-3  # a recording whose IMU stopped at frame 9
+    seq.imu = dataclasses.replace(seq.imu, t=seq.imu.t[keep], gyro=seq.imu.gyro[keep], accel=seq.imu.accel[keep])
+    with caplog.at_level("WARNING"):
+        run_dvi_sequential(seq, tmp_path / "cut", str(weights), window=4, iterations=1, max_frames=16)
+    assert "the IMU ends" in caplog.text and "the last 6 of 16 frames" in caplog.text
+    traj = read_tum(tmp_path / "cut" / "trajectory.tum")
+    assert np.allclose(traj.t, seq.frame_times[:10]) and np.all(np.isfinite(traj.T))
 
 
 def test_onnxruntime_frontend_matches_torch(sequence, tmp_path):

@@ -410,3 +410,24 @@ def test_zenoh_second_process_streams_and_its_loss_is_noticed(namespace, how):
         child.stdout.close()
         child.stderr.close()
         parent.close()
+
+
+def test_heartbeats_keep_a_busy_upstream_from_looking_stalled(monkeypatch):
+    """A consumer's idle timer counts its upstream's ``running`` statuses (heartbeats during long work that
+    sends nothing) as input; once they stop, the idle timeout fires as before."""
+    from dvi_common.pipeline import lifecycle
+    from dvi_common.pipeline.lifecycle import Lifecycle, UpstreamFailure
+
+    monkeypatch.setattr(lifecycle, "HEARTBEAT_EVERY_S", 0.0)
+    t = InMemoryTransport()
+    busy = Lifecycle(t, "frontend", downstream=("backend",))
+    waiting = Lifecycle(t, "backend", upstream="frontend", idle_timeout_s=0.3)
+    t_end = time.monotonic() + 1.0  # three idle timeouts long, no data at all
+    while time.monotonic() < t_end:
+        busy.heartbeat()
+        waiting.check_alive()
+        time.sleep(0.05)
+    assert "frontend" in waiting.heard
+    time.sleep(0.4)
+    with pytest.raises(UpstreamFailure, match="no input from frontend"):
+        waiting.check_alive()

@@ -10,6 +10,9 @@
   session with messages still queued would lose them.
 - An upstream ``error`` status, a peer that dies (zenoh liveliness) before finishing, or no progress for
   ``idle_timeout_s`` ends the process with a clear error instead of a hang.
+- A stage busy for long without sending (the learned system's global phase) calls :meth:`Lifecycle.heartbeat`:
+  an upstream's ``running`` status counts as input for its consumers' idle timer, so a working peer is not
+  mistaken for a stalled one.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ DEFAULT_POLL_S = 0.05
 PROGRESS_EVERY = 4  # messages between progress reports
 DEFAULT_WINDOW = 24  # messages in flight per consumer (well below the subscription queue bound)
 LOST_GRACE_S = 2.0  # after a peer's token vanishes, how long its last status may still be on the way
+HEARTBEAT_EVERY_S = 1.0  # at most one heartbeat status a second
 _COUNT_RE = re.compile(r"frames=(\d+)")
 
 
@@ -69,6 +73,8 @@ class Lifecycle:
         self._status = transport.subscribe(TOPIC_STATUS)
         self._last_input = time.monotonic()
         self._reported = 0
+        self._last_beat = float("-inf")
+        self.heard: dict[str, float] = {}  # process -> monotonic time of its last status
         if hasattr(transport, "watch_peer"):
             for name in ([upstream] if upstream else []) + list(downstream):
                 transport.watch_peer(name, self._on_lost)
@@ -81,7 +87,10 @@ class Lifecycle:
             msg = self._status.recv(timeout=0)
             if msg is None:
                 return
+            self.heard[msg.process] = time.monotonic()
             if msg.process == self.upstream:
+                if msg.state == RUNNING:  # alive and working (progress or a heartbeat)
+                    self._last_input = max(self._last_input, self.heard[msg.process])
                 if msg.state == ERROR:
                     raise UpstreamFailure(f"{self.upstream} reported an error: {msg.message}")
                 if msg.state == FINISHED:
@@ -128,6 +137,14 @@ class Lifecycle:
         if force or handled - self._reported >= PROGRESS_EVERY:
             self.announce(RUNNING, handled)
             self._reported = handled
+
+    def heartbeat(self) -> None:
+        """Announce that this process is alive and working (rate-limited to :data:`HEARTBEAT_EVERY_S`); call
+        it during long computations that send nothing."""
+        now = time.monotonic()
+        if now - self._last_beat >= HEARTBEAT_EVERY_S:
+            self._last_beat = now
+            self.announce(RUNNING, self._reported)
 
     # ---- producer side ---------------------------------------------------------------------------
     def _wait(self, done, what: str) -> None:

@@ -30,9 +30,22 @@ def imu_index_after(imu, t: float) -> int:
     return int(np.searchsorted(imu.t, t, side="right"))
 
 
+def frames_within_imu(seq: Sequence, n: int) -> int:
+    """How many of the first ``n`` frames an inertial run can use: those up to the last IMU sample. Frames
+    after the IMU's end (a recording whose IMU stopped first) would have no preintegration; they are left
+    out with a warning instead of failing the run at the first of them."""
+    if seq.imu is None or not len(seq.imu.t) or n == 0:
+        return n
+    usable = int(np.searchsorted(np.asarray(seq.frame_times[:n]), float(seq.imu.t[-1]), side="right"))
+    if usable < n:
+        log.warning("the IMU ends at t=%.3f s: the last %d of %d frames come after it and are not used",
+                    float(seq.imu.t[-1]), n - usable, n)
+    return usable
+
+
 def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None = None,
          wait_subscribers_s: float = 30.0, expect: dict[str, int] | None = None,
-         consumers: tuple[str, ...] = (), idle_timeout_s: float = 60.0) -> int:
+         consumers: tuple[str, ...] = (), idle_timeout_s: float = 60.0, inertial: bool = False) -> int:
     """Publish the sequence; returns the number of frames sent.
 
     Args:
@@ -41,6 +54,7 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
         expect: topic -> number of subscribers to wait for before streaming.
         consumers: processes whose progress reports pace the player (flow control) and which must
             acknowledge every frame before the player returns; empty: no pacing (in-process use).
+        inertial: the run uses the IMU: frames after its last sample are not sent (:func:`frames_within_imu`).
     """
     expect = expect or {FRAMES: 1}
     life = Lifecycle(transport, PROCESS, downstream=consumers, idle_timeout_s=idle_timeout_s)
@@ -50,6 +64,8 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
     imu = seq.imu
     k_imu = 0
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
+    if inertial:
+        n = frames_within_imu(seq, n)
     t_wall0 = time.monotonic()
     t_seq0 = float(seq.frame_times[0]) if n else 0.0
     sent = 0
