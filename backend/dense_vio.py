@@ -48,7 +48,8 @@ SOLVERS = ("lm", "isam2")  # the window: batch LM with marginal priors, or iSAM2
 IMU_WEIGHT_CHANGE = 0.05  # rebuild an IMU factor when w^u moved by more than this (relative)
 IMU_LOOKAHEAD_S = 0.02  # samples past a time that its interpolated measurements use (4 at 200 Hz)
 GLOBAL_LM_ITERATIONS = 5  # per global packet (the batch over every keyframe)
-MAX_GLOBAL_PART_BYTES = 4 << 30  # edge arrays buffered for one global iteration sent in parts (guards memory)
+MAX_GLOBAL_PART_BYTES = 4 << 30  # edge arrays held for one global iteration sent in parts (about twice that
+# while they are merged): guards memory against a frontend that never sends the last part
 LEVELLING_HALF_WINDOW_S = 0.1  # accelerometer average around the first keyframe that levels its pose
 
 
@@ -423,11 +424,17 @@ class DenseVioBackend:
                                   disp_obs=obs)
             else:
                 self.add_keyframe(int(packet.new_keyframe), t, depth, disp_obs=obs, image_motion=packet.new_keyframe_flow)
+        if self._global_parts and not packet.global_phase:
+            log.warning("%d parts of an unfinished global iteration dropped", len(self._global_parts))
+            self._global_parts = []
         if packet.global_phase:
             if packet.more_parts:
                 return self._buffer_global_part(packet), poses
             if self._global_parts:
-                packet, self._global_parts = merge_edges([*self._global_parts, packet]), []
+                parts, self._global_parts = [*self._global_parts, packet], []
+                if any(p.iteration != packet.iteration for p in parts):
+                    raise DataError("the parts of a global iteration carry different iteration numbers")
+                packet = merge_edges(parts)
             # without edges: the request for every keyframe's state that opens the phase
             return (self.apply_global(packet) if len(packet.ii) else self.global_state(packet.header.stamp)), poses
         if len(packet.ii):

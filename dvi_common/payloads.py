@@ -146,11 +146,16 @@ _EDGE_FIELDS = ("ii", "jj", "target", "weight", "feature_weight", "imu_weight", 
 
 
 def split_edges(packet: DenseFactorPacketPayload, max_bytes: int) -> list[DenseFactorPacketPayload]:
-    """A global-phase packet as parts of whole edges, each part's edge arrays under ``max_bytes`` (at least
-    one edge per part); every part but the last has ``more_parts``. Appearance maps go with the first part.
-    A packet that already fits comes back as the only part."""
+    """A global-phase packet (edges only) as parts of whole edges, each part's edge arrays under
+    ``max_bytes`` (at least one edge per part); every part but the last has ``more_parts``. A packet that
+    already fits comes back as the only part."""
     if not packet.global_phase:
         raise ValueError("only a global-phase packet is sent in parts (a window packet opens keyframes)")
+    extra = [name for name, value in (("appearance", packet.appearance), ("pose_times", packet.pose_times),
+                                      ("new_keyframe", packet.new_keyframe), ("observed_depth", packet.observed_depth))
+             if value is not None and (name != "appearance" or value)]
+    if extra:
+        raise ValueError(f"a packet sent in parts carries edges only, not {', '.join(extra)}")
     E = len(packet.ii)
     per_edge = sum(np.asarray(a).nbytes for a in (getattr(packet, f) for f in _EDGE_FIELDS) if a is not None)
     per_edge = per_edge / max(E, 1)
@@ -161,10 +166,8 @@ def split_edges(packet: DenseFactorPacketPayload, max_bytes: int) -> list[DenseF
     for start in range(0, E, n):
         rows = slice(start, start + n)
         edge = {f: (None if getattr(packet, f) is None else getattr(packet, f)[rows]) for f in _EDGE_FIELDS}
-        parts.append(DenseFactorPacketPayload(
-            header=packet.header, iteration=packet.iteration,
-            appearance=packet.appearance if start == 0 else {}, global_phase=True,
-            more_parts=start + n < E, **edge))
+        parts.append(DenseFactorPacketPayload(header=packet.header, iteration=packet.iteration, global_phase=True,
+                                              more_parts=start + n < E, **edge))
     return parts
 
 
@@ -181,8 +184,5 @@ def merge_edges(parts: list[DenseFactorPacketPayload]) -> DenseFactorPacketPaylo
         if any(present) and not all(present):
             raise ValueError(f"the parts of one global iteration disagree on sending {f}")
         edge[f] = np.concatenate(arrays) if all(present) else None
-    appearance = {}
-    for p in parts:
-        appearance.update(p.appearance)
-    return DenseFactorPacketPayload(header=last.header, iteration=last.iteration, appearance=appearance,
-                                    global_phase=True, more_parts=False, **edge)
+    return DenseFactorPacketPayload(header=last.header, iteration=last.iteration, global_phase=True,
+                                    more_parts=False, **edge)

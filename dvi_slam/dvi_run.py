@@ -152,7 +152,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
             return codec.decode(StatePayload, codec.encode(state))
 
         session = DviFrontendSession(fe, exchange)
-        keyframes = no_depth = 0
+        keyframes = with_depth = 0
         for i in range(n):
             t = float(seq.frame_times[i])
             try:
@@ -162,11 +162,11 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
                 continue
             if rgbd and f.depth is None:  # as the frontend process does: an unmatched frame is skipped
                 log.error("skipping frame %d: no depth map matched to it (--sensors %s)", i, sensors)
-                no_depth += 1
                 continue
+            with_depth += f.depth is not None
             keyframes += session.add_frame(i, t, f.images[cam.name], f.depth if rgbd else None,
                                            f.images.get(right.name) if stereo else None)
-        if rgbd and no_depth == n:
+        if rgbd and not with_depth:
             raise DataError(f"no frame has a depth map (--sensors {sensors} needs RGB-D data)", seq.name)
         session.finish()
         for t, T in be.flush():

@@ -218,13 +218,17 @@ def _read_or_empty(path: Path):
 def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool) -> dict:
     """Write metrics.json and the trajectory plot for a finished run."""
     from dvi_common.evaluation import evaluate
+    from dvi_common.pipeline.player import frames_within_imu
     from dvi_common.plotting import plot_trajectories
 
     traj = _read_or_empty(out / TRAJECTORY_FILE)
     kfs = _read_or_empty(out / KEYFRAMES_FILE)
     duration = seq.duration()
-    if opt.max_frames is not None and 2 <= opt.max_frames < len(seq):  # the RTF of the part that was run
-        duration = float(seq.frame_times[opt.max_frames - 1] - seq.frame_times[0])
+    n_run = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
+    if opt.sensors.endswith("imu"):
+        n_run = frames_within_imu(seq, n_run, warn=False)  # frames after the IMU's end were not run
+    if 2 <= n_run < len(seq):  # the RTF of the part that was run
+        duration = float(seq.frame_times[n_run - 1] - seq.frame_times[0])
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
                "resolution": resolution_text(opt.resolution),
                **({"precision": opt.precision} if opt.system == "dvi" else {}),

@@ -261,11 +261,12 @@ class DviFrontend:
         disps = torch.stack([torch.as_tensor(state.depths[int(f)], dtype=torch.float32) for f in state.frame_indices])
         return lie.inv(T_wc), disps
 
-    def global_edges(self, state: StatePayload) -> list[tuple[int, int]]:
+    def global_edges(self, state: StatePayload, on_source=None) -> list[tuple[int, int]]:
         """The global frame graph over a state's keyframes: temporal edges (both directions, ``radius``) plus
         spatial ones: for each keyframe, up to ``spatial_per_keyframe`` non-adjacent keyframes whose mean
         induced flow from it (the current poses and depths) is below ``spatial_max_flow`` grid pixels with at
-        least half of its points in view (DROID's flow distance: scale-free, it needs no metric threshold)."""
+        least half of its points in view (DROID's flow distance: scale-free, it needs no metric threshold).
+        ``on_source()`` is called after each source keyframe's search (n^2 projections on a long flight)."""
         frames = [int(f) for f in state.frame_indices if int(f) in self.archive]
         r = self.cfg.radius
         edges = {(a, b) for i, a in enumerate(frames) for b in frames[max(0, i - r):i + r + 1] if a != b}
@@ -294,6 +295,8 @@ class DviFrontend:
             for _, b in sorted(close)[:self.cfg.spatial_per_keyframe]:
                 edges.add((a, b))
                 edges.add((b, a))
+            if on_source is not None:
+                on_source()
         return sorted(edges)
 
     def initial_depth(self) -> np.ndarray:
@@ -356,7 +359,7 @@ class DviFrontendSession:
         start = self._control_packet(0.0)
         start.global_phase = True
         state = self._send(start)  # the backend answers with every keyframe
-        edges = self.fe.global_edges(state)
+        edges = self.fe.global_edges(state, on_source=self.heartbeat)
         log.info("global phase: %d keyframes, %d edges, %d iterations", len(state.frame_indices), len(edges),
                  self.fe.cfg.global_iterations)
         for it in range(self.fe.cfg.global_iterations):

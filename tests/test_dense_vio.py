@@ -3,6 +3,8 @@ oracle factor packets (ground-truth correspondences) from a synthetic world with
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -255,6 +257,18 @@ def test_global_parts_are_held_to_the_last_and_bounded(monkeypatch):
     pk.global_phase = pk.more_parts = True
     state, _ = be.handle(pk)
     assert len(state.frame_indices) == 0 and be.global_trajectory() is None  # held, not solved
+    solved = {}
+    monkeypatch.setattr(be, "apply_global", lambda packet: solved.setdefault("edges", len(packet.ii)) and be.state())
+    rest = w.packet(frames[:3], rng, seq=1001)
+    rest.global_phase = True
+    be.handle(rest)
+    assert solved["edges"] == len(pk.ii) + len(rest.ii) and be._global_parts == []  # one solve over both
+    monkeypatch.undo()
+    be.handle(pk)
+    with pytest.raises(DataError, match="different iteration"):
+        be.handle(dataclasses.replace(rest, iteration=rest.iteration + 1))
+    assert be._global_parts == []
+    be.handle(pk)
     monkeypatch.setattr(dense_vio, "MAX_GLOBAL_PART_BYTES", 2 * (pk.target.nbytes + pk.weight.nbytes) - 1)
     with pytest.raises(DataError, match="parts exceed"):
         be.handle(pk)

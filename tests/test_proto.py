@@ -218,25 +218,26 @@ def test_global_packet_splits_into_parts_that_fit_and_merge_back():
     E, h, w = 7, 4, 5
     p = DenseFactorPacketPayload(_header("factors"), 3, np.arange(E), np.arange(E)[::-1].copy(),
                                  rng.normal(size=(E, h, w, 2)).astype(np.float32),
-                                 rng.random((E, h, w, 2)).astype(np.float32),
-                                 appearance={2: np.ones((4, 8, 10), np.float32)}, global_phase=True,
+                                 rng.random((E, h, w, 2)).astype(np.float32), global_phase=True,
                                  jj_camera=rng.integers(0, 2, E))
     per_edge = 8 + 8 + 8 + 2 * h * w * 2 * 4  # ii, jj, jj_camera, target, weight
     parts = split_edges(p, int(2.5 * per_edge))  # two edges a part
     assert [len(q.ii) for q in parts] == [2, 2, 2, 1]
     assert [q.more_parts for q in parts] == [True, True, True, False]
-    assert list(parts[0].appearance) == [2] and not any(q.appearance for q in parts[1:])
     decoded = [codec.decode(DenseFactorPacketPayload, codec.encode(q)) for q in parts]  # each part is a valid message on its own
     whole = merge_edges(decoded)
     assert not whole.more_parts and whole.global_phase and whole.iteration == 3
     for name in ("ii", "jj", "target", "weight", "jj_camera"):
         np.testing.assert_array_equal(getattr(whole, name), getattr(p, name))
     assert whole.feature_weight is None and whole.imu_weight is None
-    np.testing.assert_array_equal(whole.appearance[2], p.appearance[2])
     assert split_edges(p, 10 ** 9) == [p]  # fits: sent as it is
     assert [len(q.ii) for q in split_edges(p, 1)] == [1] * E  # at least one edge a part
     with pytest.raises(ValueError, match="global-phase"):
         split_edges(dataclasses.replace(p, global_phase=False), per_edge)
+    for extra in ({"appearance": {2: np.ones((4, 8, 10), np.float32)}}, {"pose_times": np.array([0.5])},
+                  {"new_keyframe": 0, "new_keyframe_depth": np.ones((h, w), np.float32)}):
+        with pytest.raises(ValueError, match="edges only"):  # nothing the backend must act on goes missing
+            split_edges(dataclasses.replace(p, **extra), per_edge)
     with pytest.raises(InvalidPayload, match="more_parts belongs to the global phase"):
         codec.encode(dataclasses.replace(p, global_phase=False, more_parts=True))
 

@@ -30,14 +30,14 @@ def imu_index_after(imu, t: float) -> int:
     return int(np.searchsorted(imu.t, t, side="right"))
 
 
-def frames_within_imu(seq: Sequence, n: int) -> int:
+def frames_within_imu(seq: Sequence, n: int, warn: bool = True) -> int:
     """How many of the first ``n`` frames an inertial run can use: those up to the last IMU sample. Frames
     after the IMU's end (a recording whose IMU stopped first) would have no preintegration; they are left
     out with a warning instead of failing the run at the first of them."""
     if seq.imu is None or not len(seq.imu.t) or n == 0:
         return n
     usable = int(np.searchsorted(np.asarray(seq.frame_times[:n]), float(seq.imu.t[-1]), side="right"))
-    if usable < n:
+    if usable < n and warn:
         log.warning("the IMU ends at t=%.3f s: the last %d of %d frames come after it and are not used",
                     float(seq.imu.t[-1]), n - usable, n)
     return usable
