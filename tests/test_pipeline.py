@@ -87,3 +87,16 @@ def test_dead_frontend_stops_backend_and_keeps_trajectory(synth_seq, tmp_path):
             if p.poll() is None:
                 p.kill()
             p.wait(timeout=10)
+
+
+def test_frames_within_imu_counts_the_frames_up_to_the_last_sample(caplog):
+    from types import SimpleNamespace
+
+    from dvi_common.pipeline.player import frames_within_imu
+
+    seq = SimpleNamespace(frame_times=np.arange(10) * 0.05, imu=SimpleNamespace(t=np.linspace(0.0, 0.31, 63)))
+    with caplog.at_level("WARNING"):
+        assert frames_within_imu(seq, 10) == 7  # frames at 0.00 .. 0.30 s, the IMU to 0.31 s
+    assert "the last 3 of 10 frames" in caplog.text
+    assert frames_within_imu(seq, 5) == 5  # all within
+    assert frames_within_imu(SimpleNamespace(frame_times=seq.frame_times, imu=None), 10) == 10  # no IMU: all
