@@ -314,8 +314,8 @@ class DviFrontendSession:
     """
 
     def __init__(self, frontend: DviFrontend, exchange, heartbeat=None):
-        """``heartbeat()``, if given, is called during the global phase's long network passes (a process
-        tells its peers it is working)."""
+        """``heartbeat()``, if given, is called after each keyframe iteration and during the global phase's
+        long network passes (a process tells its peers it is working)."""
         self.fe = frontend
         self.exchange = exchange
         self.heartbeat = heartbeat
@@ -347,6 +347,8 @@ class DviFrontendSession:
             if packet is None:
                 break
             self.state = self._send(packet, t)
+            if self.heartbeat is not None:
+                self.heartbeat()  # a keyframe's iterations take seconds on a CPU, between progress reports
         self.fe.forget(list(self.state.frame_indices))
         return True
 

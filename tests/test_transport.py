@@ -431,3 +431,48 @@ def test_heartbeats_keep_a_busy_upstream_from_looking_stalled(monkeypatch):
     time.sleep(0.4)
     with pytest.raises(UpstreamFailure, match="no input from frontend"):
         waiting.check_alive()
+
+
+def test_each_process_numbers_its_own_status_stream(pair, caplog):
+    """Every process publishes on the status topic with its own numbering; each is its own stream, so a
+    listener sees no gaps or repeats when their statuses interleave (two zenoh sessions, two processes)."""
+    from dvi_common.pipeline.lifecycle import RUNNING, Lifecycle
+
+    ta, tb = pair
+    listener = ta.subscribe("status")
+    assert tb.wait_for_subscribers("status", 1, timeout=RECV_TIMEOUT_S)
+    a, b = Lifecycle(ta, "frontend"), Lifecycle(tb, "backend")
+    with caplog.at_level("WARNING"):
+        for k in range(3):
+            a.announce(RUNNING, k)
+            b.announce(RUNNING, k)
+            b.announce(RUNNING, k)
+        got = [listener.recv(timeout=RECV_TIMEOUT_S) for _ in range(9)]
+    assert all(m is not None for m in got)
+    assert {m.header.stream_id for m in got} == {"status.frontend", "status.backend"}
+    assert "jumped" not in caplog.text and "repeated" not in caplog.text and "restarted" not in caplog.text
+
+
+def test_a_consumers_heartbeats_count_as_progress_for_its_producer(monkeypatch):
+    import threading
+
+    from dvi_common.pipeline import lifecycle
+    from dvi_common.pipeline.lifecycle import Lifecycle
+
+    monkeypatch.setattr(lifecycle, "HEARTBEAT_EVERY_S", 0.0)
+    t = InMemoryTransport()
+    producer = Lifecycle(t, "player", downstream=("frontend",), idle_timeout_s=0.3)
+    consumer = Lifecycle(t, "frontend", upstream="player")
+
+    def busy_then_done():  # a second of work with heartbeats only, then the acknowledgement
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            consumer.heartbeat()
+            time.sleep(0.05)
+        consumer.report_progress(1, force=True)
+
+    worker = threading.Thread(target=busy_then_done)
+    worker.start()
+    producer.wait_drained(1)  # no DownstreamFailure: the heartbeats were progress
+    worker.join()
+    assert producer.acked["frontend"] == 1

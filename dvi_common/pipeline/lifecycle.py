@@ -10,9 +10,10 @@
   session with messages still queued would lose them.
 - An upstream ``error`` status, a peer that dies (zenoh liveliness) before finishing, or no progress for
   ``idle_timeout_s`` ends the process with a clear error instead of a hang.
-- A stage busy for long without sending (the learned system's global phase) calls :meth:`Lifecycle.heartbeat`:
-  an upstream's ``running`` status counts as input for its consumers' idle timer, so a working peer is not
-  mistaken for a stalled one.
+- A stage busy for long without sending or handling a message (a learned keyframe's network iterations, the
+  global phase) calls :meth:`Lifecycle.heartbeat`: an upstream's ``running`` status counts as input for its
+  consumers' idle timer, and a consumer's as progress for its producer, so a working peer is not mistaken
+  for a stalled one.
 """
 
 from __future__ import annotations
@@ -153,8 +154,8 @@ class Lifecycle:
             self._poll()
             if done():
                 return
-            if self.acked != last:
-                t_last, last = time.monotonic(), dict(self.acked)
+            if self.acked != last or any(self.heard.get(n, t_last) > t_last for n in self.acked):
+                t_last, last = time.monotonic(), dict(self.acked)  # progress, or a consumer's heartbeat
             for name in self.acked:
                 if self._dead(name):
                     raise DownstreamFailure(f"{name} process died ({what})")
@@ -181,8 +182,9 @@ class Lifecycle:
         self._wait(lambda: all(n >= sent for n in self.acked.values()), "waiting for the last messages")
 
     def announce(self, state: str, count: int, detail: str = "") -> None:
-        self.transport.publish(TOPIC_STATUS, StatusPayload(Header(TOPIC_STATUS, 0, time.time()), self.process,
-                                                           state, status_message(count, detail)))
+        # one stream per process: the status topic has a publisher in every process, each numbering its own
+        header = Header(f"{TOPIC_STATUS}.{self.process}", 0, time.time())
+        self.transport.publish(TOPIC_STATUS, StatusPayload(header, self.process, state, status_message(count, detail)))
 
     def close(self) -> None:
         self._status.close()
