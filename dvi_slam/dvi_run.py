@@ -118,7 +118,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
     from dvi_common.payloads import DenseFactorPacketPayload, StatePayload
-    from dvi_common.pipeline.player import frames_within_imu, imu_index_after
+    from dvi_common.pipeline.player import frames_to_run, imu_index_after
     from dvi_common.transport import codec
     from frontend.dvi_frontend import DviFrontend, DviFrontendSession
 
@@ -134,9 +134,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
                          right_camera=right, solver=solver)
     t0 = time.time()
     k_imu = 0
-    n = len(seq) if max_frames is None else min(max_frames, len(seq))
-    if inertial:
-        n = frames_within_imu(seq, n)
+    n = frames_to_run(seq, max_frames, inertial)
     with TumWriter(out / "trajectory.tum") as writer:
         def exchange(packet):
             nonlocal k_imu

@@ -167,7 +167,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     from backend.classic_vio import ClassicVioBackend
     from dvi_common.data.types import Frame
     from dvi_common.payloads import CameraFramePayload, Header
-    from dvi_common.pipeline.player import TRAILING_IMU_S, frames_within_imu, imu_index_after
+    from dvi_common.pipeline.player import TRAILING_IMU_S, frames_to_run, imu_index_after
     from dvi_common.transport import codec
     from frontend.classic import ClassicFrontend
 
@@ -178,7 +178,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
                            config=classic_config(opt.zero_motion))
     t0 = time.time()
     k_imu = 0
-    n = frames_within_imu(seq, len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq)))
+    n = frames_to_run(seq, opt.max_frames, inertial=True)
     with TumWriter(out / TRAJECTORY_FILE) as writer:
         def emit(_returned) -> None:
             writer.write_estimates(be.pop_new_estimates())
@@ -218,15 +218,13 @@ def _read_or_empty(path: Path):
 def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool) -> dict:
     """Write metrics.json and the trajectory plot for a finished run."""
     from dvi_common.evaluation import evaluate
-    from dvi_common.pipeline.player import frames_within_imu
+    from dvi_common.pipeline.player import frames_to_run
     from dvi_common.plotting import plot_trajectories
 
     traj = _read_or_empty(out / TRAJECTORY_FILE)
     kfs = _read_or_empty(out / KEYFRAMES_FILE)
     duration = seq.duration()
-    n_run = len(seq) if opt.max_frames is None else min(opt.max_frames, len(seq))
-    if opt.sensors.endswith("imu"):
-        n_run = frames_within_imu(seq, n_run, warn=False)  # frames after the IMU's end were not run
+    n_run = frames_to_run(seq, opt.max_frames, opt.sensors.endswith("imu"), warn=False)
     if 2 <= n_run < len(seq):  # the RTF of the part that was run
         duration = float(seq.frame_times[n_run - 1] - seq.frame_times[0])
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,

@@ -43,6 +43,13 @@ def frames_within_imu(seq: Sequence, n: int, warn: bool = True) -> int:
     return usable
 
 
+def frames_to_run(seq: Sequence, max_frames: int | None, inertial: bool, warn: bool = True) -> int:
+    """How many leading frames a run takes: ``max_frames`` of them at most, and for an inertial run none
+    after the IMU's end (:func:`frames_within_imu`)."""
+    n = len(seq) if max_frames is None else min(max_frames, len(seq))
+    return frames_within_imu(seq, n, warn) if inertial else n
+
+
 def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None = None,
          wait_subscribers_s: float = 30.0, expect: dict[str, int] | None = None,
          consumers: tuple[str, ...] = (), idle_timeout_s: float = 60.0, inertial: bool = False) -> int:
@@ -63,9 +70,7 @@ def play(seq: Sequence, transport, realtime: float = 0.0, max_frames: int | None
             raise TimeoutError(f"player: no subscriber on '{topic}' after {wait_subscribers_s:.0f} s")
     imu = seq.imu
     k_imu = 0
-    n = len(seq) if max_frames is None else min(max_frames, len(seq))
-    if inertial:
-        n = frames_within_imu(seq, n)
+    n = frames_to_run(seq, max_frames, inertial)
     t_wall0 = time.monotonic()
     t_seq0 = float(seq.frame_times[0]) if n else 0.0
     sent = 0
