@@ -29,6 +29,9 @@ PROCESS_REPORT = "process_{}.json"
 INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
 """``--precision`` of the learned frontend: the network's layers in float32, under bfloat16 autocast, or bf16
 where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_network`."""
+# zenoh's own warnings (a transport closed, a message it could not send) reach stderr; RUST_LOG overrides. The
+# orchestrator's "scouting delay elapsed" at start-up (peers not listening yet, retried) is left out.
+ZENOH_LOG_LEVEL = "warn,zenoh::net::runtime::orchestrator=error"
 
 
 def nonnegative_float(s: str) -> float:
@@ -100,6 +103,13 @@ def _die_with_parent() -> None:
         pass
 
 
+def _init_zenoh_log() -> None:
+    """Route zenoh's Rust log to stderr at ZENOH_LOG_LEVEL (or RUST_LOG), so transport trouble is seen."""
+    import zenoh
+
+    zenoh.init_log_from_env_or(ZENOH_LOG_LEVEL)
+
+
 def _main(process: str, argv, build, run) -> int:
     p = common_parser(f"dvi-{process}")
     build(p)
@@ -109,6 +119,7 @@ def _main(process: str, argv, build, run) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run finally blocks: sessions close cleanly
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format=f"%(asctime)s {process} %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    _init_zenoh_log()
     t0 = time.time()
     try:
         seq = _open(args)

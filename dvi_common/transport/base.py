@@ -4,11 +4,14 @@ A :class:`Transport` publishes payload dataclasses on named topics and hands out
 :class:`Subscription`\\ s with a bounded queue. Nothing is dropped silently: a full queue blocks the
 publisher (zenoh: reliable + congestion control BLOCK). The transport stamps a per-stream sequence
 number on every published message; each subscription checks them (:class:`SequenceTracker`) and
-rejects malformed messages with a logged error and a count, never an exception in ``recv``.
+rejects malformed messages with a logged error and a count, never an exception in ``recv``. Where the
+transport can (zenoh: the publisher's bounded history, see :mod:`.history`), a subscription that sees a gap
+fetches the missing messages again before handing out the next one.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import queue
@@ -38,6 +41,7 @@ DEFAULT_WAIT_TIMEOUT_S = 10.0
 LOG_FIRST_REJECTIONS = 10        # then every LOG_EVERY_REJECTION-th, so a flood of garbage cannot flood logs
 LOG_EVERY_REJECTION = 1000
 POLL_S = 0.05                    # how often blocked queue operations re-check whether they were closed
+RECOVERED_KEYS_KEPT = 1024       # recovered (stream, seq) remembered, so that their late originals are dropped
 
 # Conventional topics of the pipeline and what they carry; subscribe() looks the type up here when
 # none is given. Other topics are fine but need an explicit payload type.
@@ -103,8 +107,14 @@ class Subscription(ABC):
         self.max_message_bytes = max_message_bytes
         self.received = 0
         self.rejected = 0
+        self.recovered = 0
         self.tracker = SequenceTracker(f"subscription {topic!r}")
         self.closed = False
+        self.recover_idle_s: float | None = None  # tail recovery after this long without input (see recv)
+        self._ready: collections.deque = collections.deque()  # accepted payloads not yet handed out
+        self._recovered_keys: collections.deque = collections.deque(maxlen=RECOVERED_KEYS_KEPT)
+        self._last_arrival = time.monotonic()
+        self._last_tail_query = time.monotonic()
 
     @property
     def gaps(self) -> int:
@@ -136,43 +146,112 @@ class Subscription(ABC):
                     return None
         return None
 
+    recovers = False  # whether _recover can fetch lost messages again (the zenoh transport)
+
+    def _recover(self, stream_id: str, first: int, last: int | None) -> list[Envelope]:
+        """Ask the publisher of ``stream_id`` again for its messages ``first..last`` (None: all after
+        ``first - 1``). Transports that cannot lose messages keep this default: nothing to recover."""
+        return []
+
     def recv(self, timeout: float | None) -> Any | None:
         """Next valid payload, or None if none arrived within ``timeout`` s (None: wait until closed).
 
-        Malformed messages are logged, counted in ``rejected`` and skipped within the same timeout.
+        Malformed messages are logged, counted in ``rejected`` and skipped within the same timeout. Where the
+        transport can recover lost messages (``recovers``), a jump in a stream's sequence numbers
+        first fetches the missing messages from the publisher and hands them out in order, and a stream
+        quiet for ``recover_idle_s`` (when set) is asked for anything after its last message (a lost last message
+        reveals no gap); the late original of a recovered message is dropped.
         """
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         while not self.closed:
+            if self._ready:
+                return self._ready.popleft()
             remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            tail = self.recovers and self.recover_idle_s is not None
+            if tail:  # wake up in time for the tail check
+                remaining = self.recover_idle_s if remaining is None else min(self.recover_idle_s, remaining)
             envelope = self._get(remaining)
             if envelope is None:
-                return None
-            payload = self._accept(envelope)
-            if payload is not None:
-                return payload
-            if deadline is not None and time.monotonic() >= deadline:
+                if not tail:
+                    return None  # _get waited the whole timeout
+                self._maybe_recover_tail()
+                if self._ready:
+                    continue
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None
+                continue
+            self._last_arrival = time.monotonic()
+            self._accept(envelope)
+            if not self._ready and deadline is not None and time.monotonic() >= deadline:
                 return None
         return None
 
-    def _accept(self, envelope: Envelope) -> Any | None:
-        """Decode and sequence-check one envelope; None (logged, counted) if it is rejected."""
+    def _decode(self, envelope: Envelope) -> Any | None:
+        """The payload of one envelope; None (logged, counted in ``rejected``) if it is malformed."""
         try:
             if envelope.schema is not None and envelope.schema != self.kind.name:
                 raise MalformedMessage(f"carries {envelope.schema[:60]!r}", self.kind.name)
             if envelope.data is not None:
-                payload = codec.decode(self.kind, envelope.data, self.max_message_bytes)
-            elif isinstance(envelope.payload, self.kind.payload_type):
-                payload = envelope.payload
-            else:
-                raise MalformedMessage(f"got a {type(envelope.payload).__name__}", self.kind.name)
+                return codec.decode(self.kind, envelope.data, self.max_message_bytes)
+            if isinstance(envelope.payload, self.kind.payload_type):
+                return envelope.payload
+            raise MalformedMessage(f"got a {type(envelope.payload).__name__}", self.kind.name)
         except MalformedMessage as e:
             self.rejected += 1
             if self.rejected <= LOG_FIRST_REJECTIONS or self.rejected % LOG_EVERY_REJECTION == 0:
                 logger.error("topic %r: rejected message #%d: %s", self.topic, self.rejected, e)
             return None
+
+    def _deliver(self, payload: Any) -> None:
         self.tracker.observe(payload.header.stream_id, payload.header.seq)
         self.received += 1
-        return payload
+        self._ready.append(payload)
+
+    def _accept(self, envelope: Envelope) -> None:
+        """Decode and sequence-check one envelope and queue it (after any messages recovered before it)."""
+        payload = self._decode(envelope)
+        if payload is None:
+            return
+        stream, seq = payload.header.stream_id, payload.header.seq
+        if (stream, seq) in self._recovered_keys:
+            logger.debug("topic %r: late original of recovered message %s/%d dropped", self.topic, stream, seq)
+            return
+        state = self.tracker.streams.get(stream)
+        if self.recovers and state is not None and seq > state.last + 1:
+            self._take_recovered(stream, state.last + 1, seq - 1)
+        self._deliver(payload)
+
+    def _take_recovered(self, stream: str, first: int, last: int | None) -> int:
+        """Fetch ``first..last`` of ``stream`` from its publisher and queue what came back, in order."""
+        found: dict[int, Any] = {}
+        for envelope in self._recover(stream, first, last):
+            payload = self._decode(envelope)
+            if payload is None or payload.header.stream_id != stream:
+                continue
+            seq = payload.header.seq
+            if seq >= first and (last is None or seq <= last):
+                found[seq] = payload
+        expected = "" if last is None else f" of {last - first + 1}"
+        if found or last is not None:
+            logger.log(logging.WARNING if len(found) == (0 if last is None else last - first + 1) else logging.ERROR,
+                       "topic %r: stream %r: recovered %d lost message(s)%s from the publisher (seq %d-%s)",
+                       self.topic, stream, len(found), expected, first, "" if last is None else last)
+        for seq in sorted(found):
+            self._recovered_keys.append((stream, seq))
+            self.recovered += 1
+            self._deliver(found[seq])
+        return len(found)
+
+    def _maybe_recover_tail(self) -> None:
+        """After ``recover_idle_s`` without input, ask each known stream's publisher for later messages."""
+        if not self.recovers or self.recover_idle_s is None or not self.tracker.streams:
+            return
+        now = time.monotonic()
+        if now - self._last_arrival < self.recover_idle_s or now - self._last_tail_query < self.recover_idle_s:
+            return
+        self._last_tail_query = now
+        for stream, state in list(self.tracker.streams.items()):
+            self._take_recovered(stream, state.last + 1, None)
 
     def __enter__(self) -> Subscription:
         return self

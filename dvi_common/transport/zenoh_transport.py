@@ -29,6 +29,7 @@ import queue
 import socket
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,7 @@ from typing import Any
 import zenoh
 
 from . import codec
+from .history import HISTORY_BYTES, HISTORY_MESSAGES, SentHistory
 from .base import (
     DEFAULT_QUEUE_SIZE,
     DEFAULT_WAIT_TIMEOUT_S,
@@ -58,6 +60,9 @@ DEFAULT_LEASE_MS = 3000            # zenoh's default is 10 s; a dead host is not
 DEFAULT_BLOCK_TIMEOUT_S = 30.0     # zenoh's default closes a link blocked for 5 s, losing data
 RX_LIMIT_FACTOR = 2                # zenoh's own receive limit, as a multiple of max_message_bytes
 ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF
+RESEND_CHUNK = "@resend"           # verbatim key chunk: no wildcard of a topic's subscriber can match it
+DEFAULT_RECOVER_IDLE_S = 2.0       # a stream quiet this long is asked for messages after its last one
+RECOVER_TIMEOUT_S = 5.0            # how long a resend query waits for the publisher's answer
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -89,6 +94,9 @@ class ZenohConfig:
             the link (a real failure then: the peer is reported lost).
         max_message_bytes: encoded message limit for publish and receive.
         queue_size: default bound of each subscription's queue.
+        history_messages, history_bytes: how much of each sent stream is kept for resend requests.
+        recover_idle_s: a subscription whose streams are quiet this long asks their publishers for
+            anything after the last message it has (None: recover only on a visible gap).
     """
 
     process: str = "dvi"
@@ -101,6 +109,9 @@ class ZenohConfig:
     block_timeout_s: float | None = None
     max_message_bytes: int = codec.DEFAULT_MAX_MESSAGE_BYTES
     queue_size: int = DEFAULT_QUEUE_SIZE
+    history_messages: int = HISTORY_MESSAGES
+    history_bytes: int = HISTORY_BYTES
+    recover_idle_s: float | None = DEFAULT_RECOVER_IDLE_S
 
     def to_zenoh(self) -> zenoh.Config:
         """The zenoh.Config this describes (peer mode, multicast scouting off unless the file says)."""
@@ -166,6 +177,27 @@ class _ZenohSubscription(Subscription):
     def _get(self, timeout: float | None) -> Envelope | None:
         return self._get_from(self._queue, timeout)
 
+    recovers = True
+
+    def _recover(self, stream_id: str, first: int, last: int | None) -> list[Envelope]:
+        """Query the publishers' resend queryables of this topic for ``stream_id``'s ``first..last``."""
+        if self._owner.closed:
+            return []
+        params = ";".join(f"{k}={urllib.parse.quote(str(v), safe='')}"  # zenoh separates parameters by ';'
+                          for k, v in (("stream", stream_id), ("from", first), ("to", "" if last is None else last)))
+        envelopes = []
+        try:
+            replies = self._owner._session.get(f"{self._owner._resend_key(self.topic)}?{params}",
+                                               target=zenoh.QueryTarget.ALL,
+                                               consolidation=zenoh.ConsolidationMode.NONE,
+                                               timeout=RECOVER_TIMEOUT_S)
+            for reply in replies:
+                if reply.ok is not None:
+                    envelopes.append(Envelope(_schema_of(reply.ok.encoding), data=reply.ok.payload.to_bytes()))
+        except zenoh.ZError as e:
+            logger.warning("topic %r: resend query for %r failed: %s", self.topic, stream_id, e)
+        return envelopes
+
     def close(self) -> None:
         if self.closed:
             return
@@ -206,6 +238,8 @@ class ZenohTransport(Transport):
         self._lock = threading.Condition()
         self._entities = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._resend_queryables: dict[str, zenoh.Queryable] = {}
+        self._history = SentHistory(self.config.history_messages, self.config.history_bytes)
         self._subs: list[_ZenohSubscription] = []
         self._ids = itertools.count()
         self._alive: set[str] = set()
@@ -222,6 +256,9 @@ class ZenohTransport(Transport):
 
     def _alive_key(self, process: str) -> str:
         return f"{KEY_ROOT}/{self.config.namespace}/alive/{process}"
+
+    def _resend_key(self, topic: str) -> str:
+        return f"{KEY_ROOT}/{self.config.namespace}/{RESEND_CHUNK}/{topic}"
 
     def _sub_token_key(self, topic: str) -> str:
         return f"{KEY_ROOT}/{self.config.namespace}/sub/{topic}/{self._session.zid()}-{next(self._ids)}"
@@ -241,14 +278,40 @@ class ZenohTransport(Transport):
                     reliability=zenoh.Reliability.RELIABLE,
                 )
                 self._publishers[topic] = pub
+                # answers subscribers that lost some of this topic's messages (see history.py)
+                self._resend_queryables[topic] = self._session.declare_queryable(
+                    self._resend_key(topic), lambda query, t=topic: self._on_resend_query(t, query))
             return pub
 
+    def _on_resend_query(self, topic: str, query: zenoh.Query) -> None:
+        """Reply with the kept messages of the asked stream and seq range (zenoh thread: quick, never raises)."""
+        try:
+            params = query.parameters
+            stream = params.get("stream")
+            if stream is None:
+                return
+            stream = urllib.parse.unquote(stream)
+            first = int(params.get("from") or 0)
+            last_text = params.get("to") or ""
+            last = int(last_text) if last_text else None
+            for msg in self._history.between(topic, stream, first, last):
+                query.reply(query.key_expr, msg.data, encoding=ENCODING.with_schema(msg.schema))
+        except (ValueError, zenoh.ZError) as e:
+            logger.warning("topic %r: bad resend query %r: %s", topic, str(query.selector)[:200], e)
+
+    def _put(self, topic: str, data: bytes, schema: str) -> None:
+        """Hand one encoded message to zenoh (a seam for tests that simulate a lost message)."""
+        self._publisher(topic).put(data, encoding=ENCODING.with_schema(schema))
+
     def publish(self, topic: str, payload: Any, *, seq: int | None = None) -> int:
-        """See :meth:`Transport.publish`. Raises InvalidPayload if it exceeds max_message_bytes."""
+        """See :meth:`Transport.publish`. Raises InvalidPayload if it exceeds max_message_bytes. The message
+        is also kept in a bounded history, so a subscriber that lost it can ask for it again."""
         stamped = self._stamp(topic, payload, seq)
         kind = codec.kind_of(type(stamped))
         data = codec.encode(stamped, self.max_message_bytes)
-        self._publisher(topic).put(data, encoding=ENCODING.with_schema(kind.name))
+        self._publisher(topic)  # declares the resend queryable before the first message can be asked for
+        self._history.add(topic, stamped.header.stream_id, stamped.header.seq, data, kind.name)
+        self._put(topic, data, kind.name)
         return stamped.header.seq
 
     def publish_bytes(self, topic: str, data: bytes, schema: str | None = None) -> None:
@@ -264,6 +327,7 @@ class ZenohTransport(Transport):
             if self.closed:
                 raise TransportError("transport is closed")
             sub = _ZenohSubscription(self, topic, kind, queue_size or self.queue_size)
+            sub.recover_idle_s = self.config.recover_idle_s
             self._subs.append(sub)
         return sub
 
