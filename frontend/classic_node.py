@@ -31,16 +31,22 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
     frames = transport.subscribe(TOPIC_FRAMES)
     if not transport.wait_for_subscribers(TOPIC_FEATURES, 1, timeout=wait_subscribers_s):
         raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FEATURES}' after {wait_subscribers_s:.0f} s")
-    done = 0
-    with stage(life, lambda: done, frames):
+    done = sent = skipped = 0  # frames handled (for the player), feature packets sent (for the backend)
+    with stage(life, lambda: sent, frames):
         for msg in upstream_messages(life, frames, lambda: done):
             frame = Frame(msg.frame_index, msg.header.stamp, msg.images, msg.depth)
-            payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
-            life.wait_for_credit(done)
-            transport.publish(TOPIC_FEATURES, payload)
+            try:
+                payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
+            except ValueError as exc:  # an image the tracker cannot take: this frame is lost, the run goes on
+                log.error("frame %d skipped: %s", msg.frame_index, exc)
+                skipped += 1
+            else:
+                life.wait_for_credit(sent)
+                transport.publish(TOPIC_FEATURES, payload)
+                sent += 1
             done += 1
             life.report_progress(done)
-        life.announce(FINISHED, done)
-        life.wait_drained(done)
-    log.info("frontend: processed %d frames", done)
+        life.announce(FINISHED, sent)
+        life.wait_drained(sent)
+    log.info("frontend: processed %d frames%s", done, f" ({skipped} skipped)" if skipped else "")
     return done

@@ -118,17 +118,28 @@ class DviFrontend:
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
 
     # ------------------------------------------------------------------------------------ keyframes
+    def check_images(self, frame: int, image: np.ndarray | None, right_image: np.ndarray | None = None,
+                     depth: np.ndarray | None = None) -> list[np.ndarray]:
+        """The frame's images as the network takes them (left, then right for stereo); ValueError for a missing
+        image, one of another size than the camera's (H,W), one not 8-bit grey, or a depth map (H,W) of
+        another size."""
+        images = [image] if self.right_camera is None else [image, right_image]
+        for im in images:
+            if im is None or np.shape(im) != (self.camera.height, self.camera.width):
+                raise ValueError(f"frame {frame}: image {None if im is None else np.shape(im)} does not match the "
+                                 f"camera {self.camera.height}x{self.camera.width}")
+            if im.dtype != np.uint8:  # scaled by 1/255 below: another depth would be silently wrong
+                raise ValueError(f"frame {frame}: images must be 8-bit grey (uint8), got {im.dtype}")
+        if depth is not None and np.shape(depth) != (self.camera.height, self.camera.width):
+            raise ValueError(f"frame {frame}: depth map {np.shape(depth)} does not match the camera "
+                             f"{self.camera.height}x{self.camera.width}")
+        return images
+
     @torch.no_grad()
     def add_frame(self, frame: int, t: float, image: np.ndarray, right_image: np.ndarray | None = None) -> bool:
         """Encode a grey uint8 image (H,W) (and the right one of a stereo rig); keep it as a keyframe when it
         moved enough. Returns True if kept."""
-        images = [image] if self.right_camera is None else [image, right_image]
-        for im in images:
-            if im is None or im.shape != (self.camera.height, self.camera.width):
-                raise ValueError(f"frame {frame}: image {None if im is None else im.shape} does not match the "
-                                 f"camera {self.camera.height}x{self.camera.width}")
-            if im.dtype != np.uint8:  # scaled by 1/255 below: another depth would be silently wrong
-                raise ValueError(f"frame {frame}: images must be 8-bit grey (uint8), got {im.dtype}")
+        images = self.check_images(frame, image, right_image)
         x = torch.from_numpy(np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images]))[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
@@ -323,15 +334,22 @@ class DviFrontendSession:
         self.state: StatePayload | None = None
         self.sent = 0
         self.t_last = -np.inf  # time of the last frame taken
-        self.skipped = 0  # frames refused for their time stamp
+        self.skipped = 0  # frames refused for their time stamp or their images
 
     def add_frame(self, frame: int, t: float, image: np.ndarray, depth: np.ndarray | None = None,
                   right_image: np.ndarray | None = None) -> bool:
         """Process one frame (``depth``: (H,W) metres from an RGB-D sensor; ``right_image``: the stereo rig's
         right image); True if it became a keyframe. A frame whose time is not finite or not after the last
-        frame's is skipped (logged): the backend's keyframes and pose times must increase."""
+        frame's is skipped (logged): the backend's keyframes and pose times must increase. So is a frame whose
+        images or depth map the network cannot take (size, type: :meth:`DviFrontend.check_images`)."""
         if not (np.isfinite(t) and t > self.t_last):
             log.error("frame %d skipped: its time %r is not after the last frame's (%r)", frame, t, self.t_last)
+            self.skipped += 1
+            return False
+        try:
+            self.fe.check_images(frame, image, right_image, depth)
+        except ValueError as exc:
+            log.error("frame %d skipped: %s", frame, exc)
             self.skipped += 1
             return False
         self.t_last = float(t)

@@ -336,3 +336,50 @@ def test_euroc_static_start_tracks_persist():
     assert np.median(drift) < 1.5
     assert fe.totals["keyframes"] == 10  # the first frame and every 0.5 s
     assert fe.totals["stereo_matched"] > 0.3 * fe.totals["total"]
+
+
+def test_frontend_process_skips_a_frame_it_cannot_take_and_goes_on():
+    """A frame with a wrong-size right image, in the frontend process loop (threaded in-memory transport,
+    a player and a backend stand-in): the frame is skipped with a logged error before it touches the tracker,
+    the backend is told the number of packets actually sent, and the run finishes."""
+    import threading
+
+    from dvi_common.payloads import CameraFramePayload
+    from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle
+    from dvi_common.transport import InMemoryTransport
+    from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_FRAMES
+    from frontend.classic_node import run_classic_frontend
+
+    frames, world, _ = _render(0, "slow", stereo=True, n=6)
+    bad = frames[2].images[world.cameras[1].name]
+    frames[2].images[world.cameras[1].name] = bad[: H // 2]
+    fe = ClassicFrontend(world.cameras)
+    with pytest.raises(ValueError, match="camera is 376x240"):
+        fe.process(frames[2])
+    assert fe.totals["frames"] == 0 and fe.last_stats is None  # refused before any state changed
+
+    t = InMemoryTransport()
+    backend = Lifecycle(t, "backend", upstream="frontend", idle_timeout_s=10.0)
+    features = t.subscribe(TOPIC_FEATURES)
+    player = Lifecycle(t, "player", downstream=("frontend",), idle_timeout_s=10.0)
+    got, result = [], {}
+
+    def run_frontend():
+        result["frames"] = run_classic_frontend(t, world.cameras, idle_timeout_s=10.0, wait_subscribers_s=5.0)
+
+    worker = threading.Thread(target=run_frontend)
+    worker.start()
+    assert t.wait_for_subscribers(TOPIC_FRAMES, 1, timeout=5.0)
+    for f in frames:
+        t.publish(TOPIC_FRAMES, CameraFramePayload(Header(TOPIC_FRAMES, 0, f.t), f.index, f.images))
+    player.announce(FINISHED, len(frames))
+    while not backend.upstream_done(len(got)):
+        msg = features.recv(timeout=0.05)
+        if msg is not None:
+            got.append(msg.frame_index)
+            backend.report_progress(len(got), force=True)
+        else:
+            backend.check_alive()
+    worker.join(10.0)
+    assert not worker.is_alive() and result["frames"] == 6
+    assert got == [0, 1, 3, 4, 5] and backend.upstream_total == 5

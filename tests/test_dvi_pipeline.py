@@ -82,6 +82,13 @@ def test_session_skips_frames_with_bad_times_and_refuses_other_depths(sequence):
     assert session.add_frame(5, 0.3, image(5))  # the run goes on
     with pytest.raises(ValueError, match="uint8"):
         fe.add_frame(6, 0.4, image(6).astype(np.uint16) * 256)
+    # images or depth the network cannot take: the session skips the frame (logged) and stays usable
+    sent = session.sent
+    assert not session.add_frame(6, 0.4, image(6).astype(np.uint16) * 256)
+    assert not session.add_frame(7, 0.5, np.zeros((10, 10), np.uint8))
+    assert not session.add_frame(8, 0.6, image(8), depth=np.ones((3, 3)))
+    assert session.skipped == 6 and session.sent == sent and [k.frame for k in fe.keyframes][-1] == 5
+    assert session.add_frame(9, 0.7, image(9))  # times of skipped frames were not taken: 0.4-0.6 stay free
 
 
 def test_cli_refuses_what_the_dvi_system_cannot_do(sequence, tmp_path):

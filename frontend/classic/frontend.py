@@ -117,6 +117,12 @@ class ClassicFrontend:
         """Whether right-image matches are computed."""
         return self.right is not None
 
+    def check_frame(self, frame: Frame) -> None:
+        """Raise ValueError if the frame lacks a camera's image or has one of another size or type."""
+        for cam in (self.left, self.right):
+            if cam is not None:
+                self._image(frame, cam)
+
     def _image(self, frame: Frame, cam: PinholeCamera) -> np.ndarray:
         """The frame's (H,W) uint8 grey image of ``cam`` (BGR input converted)."""
         if cam.name not in frame.images:
@@ -214,6 +220,7 @@ class ClassicFrontend:
             ``uv_right`` (M,2, NaN without a match) float32 pixels, ``is_keyframe``. Per-frame counts are in
             :attr:`last_stats`.
         """
+        self.check_frame(frame)  # before any state changes: a refused frame leaves the tracker as it was
         if header is None or isinstance(header, (int, np.integer)):
             seq = self._seq if header is None else int(header)
             header = Header(self.config.stream_id, seq, float(frame.t))
