@@ -196,11 +196,13 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
                 continue
             fp = codec.decode(CameraFramePayload, codec.encode(CameraFramePayload(Header("frames", i, t), i, f.images,
                                                                                  f.depth)))
+            frame = Frame(i, t, fp.images, fp.depth)
             try:
-                payload = fe.process(Frame(i, t, fp.images, fp.depth), Header("features", i, t))
+                fe.check_frame(frame)
             except ValueError as exc:  # as the frontend process does: an image the tracker cannot take
                 log.error("frame %d skipped: %s", i, exc)
                 continue
+            payload = fe.process(frame, Header("features", i, t))
             payload = codec.decode(type(payload), codec.encode(payload))
             emit([be.add_frame(payload)])
         k_end = imu_index_after(seq.imu, float(seq.frame_times[n - 1]) + TRAILING_IMU_S)

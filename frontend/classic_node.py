@@ -36,16 +36,18 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
         for msg in upstream_messages(life, frames, lambda: done):
             frame = Frame(msg.frame_index, msg.header.stamp, msg.images, msg.depth)
             try:
-                payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
+                frontend.check_frame(frame)
             except ValueError as exc:  # an image the tracker cannot take: this frame is lost, the run goes on
                 log.error("frame %d skipped: %s", msg.frame_index, exc)
                 skipped += 1
             else:
+                payload = frontend.process(frame, Header(TOPIC_FEATURES, 0, msg.header.stamp))
                 life.wait_for_credit(sent)
                 transport.publish(TOPIC_FEATURES, payload)
                 sent += 1
             done += 1
             life.report_progress(done)
+        life.report_progress(done, force=True)  # the player counts frames; FINISHED below counts packets
         life.announce(FINISHED, sent)
         life.wait_drained(sent)
     log.info("frontend: processed %d frames%s", done, f" ({skipped} skipped)" if skipped else "")

@@ -128,8 +128,9 @@ class DviFrontend:
             if im is None or np.shape(im) != (self.camera.height, self.camera.width):
                 raise ValueError(f"frame {frame}: image {None if im is None else np.shape(im)} does not match the "
                                  f"camera {self.camera.height}x{self.camera.width}")
-            if im.dtype != np.uint8:  # scaled by 1/255 below: another depth would be silently wrong
-                raise ValueError(f"frame {frame}: images must be 8-bit grey (uint8), got {im.dtype}")
+            if getattr(im, "dtype", None) != np.uint8:  # scaled by 1/255 below: another would be silently wrong
+                raise ValueError(f"frame {frame}: images must be 8-bit grey (uint8) arrays, got "
+                                 f"{getattr(im, 'dtype', type(im).__name__)}")
         if depth is not None and np.shape(depth) != (self.camera.height, self.camera.width):
             raise ValueError(f"frame {frame}: depth map {np.shape(depth)} does not match the camera "
                              f"{self.camera.height}x{self.camera.width}")

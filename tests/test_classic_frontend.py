@@ -380,6 +380,7 @@ def test_frontend_process_skips_a_frame_it_cannot_take_and_goes_on():
             backend.report_progress(len(got), force=True)
         else:
             backend.check_alive()
+    player.wait_drained(len(frames))  # the player hears that all six frames were handled
     worker.join(10.0)
     assert not worker.is_alive() and result["frames"] == 6
     assert got == [0, 1, 3, 4, 5] and backend.upstream_total == 5

@@ -35,6 +35,8 @@ def test_history_keeps_the_newest_within_count_and_byte_bounds():
     h.add("t", "s", 7, b"a", "x")
     h.add("t", "s", 8, b"b", "x")
     assert [m.seq for m in h.between("t", "s", 7, 7)] == [7]
+    h.add("t", "s", 0, b"c", "x")  # the stream restarted: its old seqs must not answer for the new ones
+    assert [m.seq for m in h.between("t", "s", 0)] == [0] and h.stream_bytes("t", "s") == 1
     with pytest.raises(ValueError, match="history bounds"):
         SentHistory(max_messages=0)
 
@@ -81,7 +83,7 @@ def test_a_lost_message_is_fetched_again_and_handed_out_in_order(pair, monkeypat
     assert len(dropped) == 1
     assert got == list(range(7))
     assert sub.recovered == 1 and sub.gaps == 0 and sub.tracker.missing == 0
-    assert any("recovered 1 lost message(s) of 1" in r.message for r in caplog.records)
+    assert any("recovered 1 of 1 lost message(s)" in r.message for r in caplog.records)
 
 
 def test_a_lost_last_message_is_fetched_after_the_stream_goes_quiet(pair, monkeypatch):
@@ -123,5 +125,65 @@ def test_a_message_evicted_from_the_history_stays_a_reported_gap(pair, monkeypat
         got = [sub.recv(RECV_TIMEOUT_S).header.seq for _ in range(5)]
     assert got == [0, 3, 4, 5, 6]  # 1 and 2 were evicted when 6 was sent
     assert sub.recovered == 3 and sub.gaps == 1 and sub.tracker.missing == 2
-    assert any("recovered 3 lost message(s) of 5" in r.message for r in caplog.records)
+    assert any("recovered 3 of 5 lost message(s)" in r.message for r in caplog.records)
     assert any("jumped from seq 0 to 3" in r.message for r in caplog.records)
+
+
+def test_recovery_while_the_queue_is_full_neither_stalls_nor_loses_the_link(monkeypatch):
+    """The resend answer travels behind queued data on the same link: the subscription keeps draining while
+    its query runs, so a consumer that starts late on a full queue still gets everything, in order."""
+    import threading
+    import time
+
+    ns = f"test{uuid.uuid4().hex[:10]}"
+    pa, pb = free_port(), free_port()
+    # zenoh's own buffers let the sender run far ahead of an 8-message queue: a history above that (the
+    # pipeline's credit window keeps real producers within 24 messages of their consumers)
+    a = ZenohTransport(ZenohConfig(process="a", namespace=ns, listen=[loopback_endpoint(pa)], history_messages=1000))
+    b = ZenohTransport(ZenohConfig(process="b", namespace=ns, listen=[loopback_endpoint(pb)],
+                                   connect=[loopback_endpoint(pa)], queue_size=8))
+    try:
+        assert a.wait_for_peer("b", RECV_TIMEOUT_S)
+        sub = b.subscribe("status")
+        assert a.wait_for_subscribers("status", 1, RECV_TIMEOUT_S)
+        lose(a, {3}, monkeypatch)
+        n = 300
+        sender = threading.Thread(target=lambda: [a.publish("status", status(i)) for i in range(n)])
+        sender.start()
+        time.sleep(1.0)  # the queue fills and zenoh's backpressure holds the sender
+        got = [sub.recv(RECV_TIMEOUT_S) for _ in range(n)]
+        sender.join(RECV_TIMEOUT_S)
+        assert [m.header.seq if m else None for m in got] == list(range(n))
+        assert sub.recovered == 1 and sub.gaps == 0 and b.peer_alive("a") and a.peer_alive("b")
+    finally:
+        b.close()
+        a.close()
+
+
+def test_a_slow_resend_answer_never_blocks_a_zero_timeout_recv(pair, monkeypatch):
+    import time
+
+    a, b = pair
+    sub = b.subscribe("status")
+    assert a.wait_for_subscribers("status", 1, RECV_TIMEOUT_S)
+    answer = a._on_resend_query
+
+    def slow_answer(topic, query):
+        time.sleep(0.5)
+        answer(topic, query)
+
+    monkeypatch.setattr(a, "_on_resend_query", slow_answer)
+    lose(a, {1}, monkeypatch)
+    for i in range(3):
+        a.publish("status", status(i))
+    assert sub.recv(RECV_TIMEOUT_S).header.seq == 0
+    longest, got = 0.0, []
+    t_end = time.monotonic() + RECV_TIMEOUT_S
+    while len(got) < 2 and time.monotonic() < t_end:  # how Lifecycle polls its status subscription
+        t0 = time.monotonic()
+        m = sub.recv(timeout=0)
+        longest = max(longest, time.monotonic() - t0)
+        if m is not None:
+            got.append(m.header.seq)
+        time.sleep(0.01)
+    assert got == [1, 2] and longest < 0.1

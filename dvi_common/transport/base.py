@@ -32,6 +32,7 @@ from dvi_common.payloads import (
 
 from . import codec
 from .errors import MalformedMessage, TransportError
+from .recovery import QUERY_POLL_S, RECOVER_TIMEOUT_S, TAIL_BACKOFF_MAX_S, PendingQuery, RecoveredKeys
 from .sequence import SequenceCounter, SequenceTracker
 
 logger = logging.getLogger(__name__)
@@ -41,7 +42,6 @@ DEFAULT_WAIT_TIMEOUT_S = 10.0
 LOG_FIRST_REJECTIONS = 10        # then every LOG_EVERY_REJECTION-th, so a flood of garbage cannot flood logs
 LOG_EVERY_REJECTION = 1000
 POLL_S = 0.05                    # how often blocked queue operations re-check whether they were closed
-RECOVERED_KEYS_KEPT = 1024       # recovered (stream, seq) remembered, so that their late originals are dropped
 
 # Conventional topics of the pipeline and what they carry; subscribe() looks the type up here when
 # none is given. Other topics are fine but need an explicit payload type.
@@ -110,11 +110,14 @@ class Subscription(ABC):
         self.recovered = 0
         self.tracker = SequenceTracker(f"subscription {topic!r}")
         self.closed = False
-        self.recover_idle_s: float | None = None  # tail recovery after this long without input (see recv)
-        self._ready: collections.deque = collections.deque()  # accepted payloads not yet handed out
-        self._recovered_keys: collections.deque = collections.deque(maxlen=RECOVERED_KEYS_KEPT)
-        self._last_arrival = time.monotonic()
-        self._last_tail_query = time.monotonic()
+        self.recover_idle_s: float | None = None  # ask quiet streams for later messages after this long
+        self._ready: collections.deque = collections.deque()  # checked payloads, next to hand out
+        self._backlog: collections.deque = collections.deque()  # decoded, arrived while a query ran
+        self._pending: PendingQuery | None = None
+        self._recovered_keys = RecoveredKeys()
+        self._empty_since: float | None = None  # when the queue was first seen empty (reset by an arrival)
+        self._tail_next: dict[str, float] = {}  # stream -> earliest time of its next quiet-stream query
+        self._tail_wait: dict[str, float] = {}  # stream -> current wait between quiet-stream queries
 
     @property
     def gaps(self) -> int:
@@ -146,42 +149,58 @@ class Subscription(ABC):
                     return None
         return None
 
-    recovers = False  # whether _recover can fetch lost messages again (the zenoh transport)
+    recovers = False  # whether _query can ask a publisher for messages again (the zenoh transport)
 
-    def _recover(self, stream_id: str, first: int, last: int | None) -> list[Envelope]:
-        """Ask the publisher of ``stream_id`` again for its messages ``first..last`` (None: all after
-        ``first - 1``). Transports that cannot lose messages keep this default: nothing to recover."""
-        return []
+    def _query(self, query: PendingQuery) -> bool:
+        """Start a resend query without waiting: append the envelopes that come back to ``query.replies`` and
+        set ``query.done`` when it is over. False where the transport cannot (it never loses messages)."""
+        return False
 
     def recv(self, timeout: float | None) -> Any | None:
         """Next valid payload, or None if none arrived within ``timeout`` s (None: wait until closed).
 
         Malformed messages are logged, counted in ``rejected`` and skipped within the same timeout. Where the
-        transport can recover lost messages (``recovers``), a jump in a stream's sequence numbers
-        first fetches the missing messages from the publisher and hands them out in order, and a stream
-        quiet for ``recover_idle_s`` (when set) is asked for anything after its last message (a lost last message
-        reveals no gap); the late original of a recovered message is dropped.
+        transport can recover lost messages (``recovers``), a jump in a stream's sequence numbers sends a
+        resend query for the missing ones, and a stream quiet for ``recover_idle_s`` (when set) is asked for
+        anything after its last message (a lost last message shows no jump). Queries never block: messages
+        that arrive meanwhile wait, and everything is handed out in sequence order once the query is over
+        (at most RECOVER_TIMEOUT_S). The late original of a recovered message is dropped.
         """
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
+        tail = self.recovers and self.recover_idle_s is not None
         while not self.closed:
             if self._ready:
+                self.received += 1
                 return self._ready.popleft()
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            tail = self.recovers and self.recover_idle_s is not None
-            if tail:  # wake up in time for the tail check
-                remaining = self.recover_idle_s if remaining is None else min(self.recover_idle_s, remaining)
-            envelope = self._get(remaining)
-            if envelope is None:
-                if not tail:
-                    return None  # _get waited the whole timeout
-                self._maybe_recover_tail()
-                if self._ready:
+            now = time.monotonic()
+            if self._pending is not None:
+                if self._pending.done.is_set() or now >= self._pending.deadline:
+                    self._finish_query()
                     continue
-                if deadline is not None and time.monotonic() >= deadline:
-                    return None
+            elif self._backlog:
+                self._admit(self._backlog.popleft())
                 continue
-            self._last_arrival = time.monotonic()
-            self._accept(envelope)
+            remaining = None if deadline is None else max(0.0, deadline - now)
+            wait = remaining
+            cap = QUERY_POLL_S if self._pending is not None else self.recover_idle_s if tail else None
+            if cap is not None:
+                wait = cap if remaining is None else min(cap, remaining)
+            envelope = self._get(wait)
+            if envelope is None:
+                if self._empty_since is None:
+                    self._empty_since = time.monotonic()
+                if tail and self._pending is None:
+                    self._maybe_query_tail()
+                if cap is None or (deadline is not None and time.monotonic() >= deadline):
+                    return None  # without a cap, _get waited the whole timeout
+                continue
+            self._empty_since = None
+            payload = self._decode(envelope)
+            if payload is not None:
+                if self._pending is not None:
+                    self._backlog.append(payload)  # drained anyway: the query's answer is behind it on the link
+                else:
+                    self._admit(payload)
             if not self._ready and deadline is not None and time.monotonic() >= deadline:
                 return None
         return None
@@ -203,55 +222,69 @@ class Subscription(ABC):
             return None
 
     def _deliver(self, payload: Any) -> None:
-        self.tracker.observe(payload.header.stream_id, payload.header.seq)
-        self.received += 1
+        stream = payload.header.stream_id
+        if self.tracker.observe(stream, payload.header.seq) == "restart":
+            self._recovered_keys.forget(stream)
+        self._tail_next.pop(stream, None)
+        self._tail_wait.pop(stream, None)
         self._ready.append(payload)
 
-    def _accept(self, envelope: Envelope) -> None:
-        """Decode and sequence-check one envelope and queue it (after any messages recovered before it)."""
-        payload = self._decode(envelope)
-        if payload is None:
-            return
+    def _admit(self, payload: Any) -> None:
+        """Sequence-check one payload: queue it, drop it (late original), or hold it behind a resend query."""
         stream, seq = payload.header.stream_id, payload.header.seq
-        if (stream, seq) in self._recovered_keys:
+        if self._recovered_keys.holds(stream, seq):
             logger.debug("topic %r: late original of recovered message %s/%d dropped", self.topic, stream, seq)
             return
         state = self.tracker.streams.get(stream)
-        if self.recovers and state is not None and seq > state.last + 1:
-            self._take_recovered(stream, state.last + 1, seq - 1)
+        if self.recovers and state is not None and seq > state.last + 1 and \
+                self._start_query(stream, state.last + 1, seq - 1, trigger=payload):
+            return
         self._deliver(payload)
 
-    def _take_recovered(self, stream: str, first: int, last: int | None) -> int:
-        """Fetch ``first..last`` of ``stream`` from its publisher and queue what came back, in order."""
+    def _start_query(self, stream: str, first: int, last: int | None, trigger: Any) -> bool:
+        query = PendingQuery(stream, first, last, trigger, time.monotonic() + RECOVER_TIMEOUT_S)
+        if not self._query(query):
+            return False
+        self._pending = query
+        return True
+
+    def _finish_query(self) -> None:
+        """Queue what the query recovered, in order, then the message that revealed the gap."""
+        query, self._pending = self._pending, None
         found: dict[int, Any] = {}
-        for envelope in self._recover(stream, first, last):
+        for envelope in list(query.replies):
             payload = self._decode(envelope)
-            if payload is None or payload.header.stream_id != stream:
-                continue
-            seq = payload.header.seq
-            if seq >= first and (last is None or seq <= last):
-                found[seq] = payload
-        expected = "" if last is None else f" of {last - first + 1}"
-        if found or last is not None:
-            logger.log(logging.WARNING if len(found) == (0 if last is None else last - first + 1) else logging.ERROR,
-                       "topic %r: stream %r: recovered %d lost message(s)%s from the publisher (seq %d-%s)",
-                       self.topic, stream, len(found), expected, first, "" if last is None else last)
+            if payload is not None and payload.header.stream_id == query.stream and query.wanted(payload.header.seq):
+                found[payload.header.seq] = payload
+        if query.last is not None:
+            asked = query.last - query.first + 1
+            logger.log(logging.WARNING if len(found) == asked else logging.ERROR,
+                       "topic %r: stream %r: recovered %d of %d lost message(s) (seq %d-%d) from the publisher",
+                       self.topic, query.stream, len(found), asked, query.first, query.last)
+        elif found:
+            logger.warning("topic %r: stream %r: recovered %d lost message(s) after seq %d from the publisher",
+                           self.topic, query.stream, len(found), query.first - 1)
         for seq in sorted(found):
-            self._recovered_keys.append((stream, seq))
+            self._recovered_keys.add(query.stream, seq)
             self.recovered += 1
             self._deliver(found[seq])
-        return len(found)
+        if query.trigger is not None:
+            self._deliver(query.trigger)  # a part not recovered stays a gap, logged by the tracker
+        elif not found:  # asked in vain: ask this stream less often until it sends again
+            wait = min(2.0 * self._tail_wait.get(query.stream, self.recover_idle_s or 0.0), TAIL_BACKOFF_MAX_S)
+            self._tail_wait[query.stream] = wait
+            self._tail_next[query.stream] = time.monotonic() + wait
 
-    def _maybe_recover_tail(self) -> None:
-        """After ``recover_idle_s`` without input, ask each known stream's publisher for later messages."""
-        if not self.recovers or self.recover_idle_s is None or not self.tracker.streams:
-            return
+    def _maybe_query_tail(self) -> None:
+        """Once the queue has been empty for ``recover_idle_s``, ask a known stream for later messages."""
         now = time.monotonic()
-        if now - self._last_arrival < self.recover_idle_s or now - self._last_tail_query < self.recover_idle_s:
+        if self._empty_since is None or now - self._empty_since < self.recover_idle_s:
             return
-        self._last_tail_query = now
-        for stream, state in list(self.tracker.streams.items()):
-            self._take_recovered(stream, state.last + 1, None)
+        for stream, state in self.tracker.streams.items():
+            if now >= self._tail_next.get(stream, 0.0):
+                self._tail_next[stream] = now + self.recover_idle_s
+                self._start_query(stream, state.last + 1, None, trigger=None)
+                return
 
     def __enter__(self) -> Subscription:
         return self

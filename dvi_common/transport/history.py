@@ -39,12 +39,15 @@ class SentHistory:
         self._lock = threading.Lock()
 
     def add(self, topic: str, stream_id: str, seq: int, data: bytes, schema: str) -> None:
-        """Remember one sent message, evicting the oldest of its stream beyond the bounds."""
+        """Remember one sent message, evicting the oldest of its stream beyond the bounds. A seq not above the
+        newest kept one starts the stream's history afresh (a restart at 0, a replay rewinding)."""
         key = (topic, stream_id)
         with self._lock:
             msgs = self._streams.setdefault(key, OrderedDict())
-            old = msgs.pop(seq, None)  # a re-sent seq replaces the earlier copy
-            size = self._bytes.get(key, 0) - (len(old.data) if old else 0)
+            if msgs and seq <= next(reversed(msgs)):
+                msgs.clear()  # the stream restarted (or rewound): older copies must not answer for its new seqs
+                self._bytes[key] = 0
+            size = self._bytes.get(key, 0)
             msgs[seq] = SentMessage(seq, data, schema)
             size += len(data)
             while len(msgs) > 1 and (len(msgs) > self.max_messages or size > self.max_bytes):

@@ -39,6 +39,7 @@ import zenoh
 
 from . import codec
 from .history import HISTORY_BYTES, HISTORY_MESSAGES, SentHistory
+from .recovery import RECOVER_TIMEOUT_S, PendingQuery
 from .base import (
     DEFAULT_QUEUE_SIZE,
     DEFAULT_WAIT_TIMEOUT_S,
@@ -62,7 +63,6 @@ RX_LIMIT_FACTOR = 2                # zenoh's own receive limit, as a multiple of
 ENCODING = zenoh.Encoding.APPLICATION_PROTOBUF
 RESEND_CHUNK = "@resend"           # verbatim key chunk: no wildcard of a topic's subscriber can match it
 DEFAULT_RECOVER_IDLE_S = 2.0       # a stream quiet this long is asked for messages after its last one
-RECOVER_TIMEOUT_S = 5.0            # how long a resend query waits for the publisher's answer
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -179,24 +179,30 @@ class _ZenohSubscription(Subscription):
 
     recovers = True
 
-    def _recover(self, stream_id: str, first: int, last: int | None) -> list[Envelope]:
-        """Query the publishers' resend queryables of this topic for ``stream_id``'s ``first..last``."""
+    def _query(self, query: PendingQuery) -> bool:
+        """Send a resend query to this topic's publishers; their replies land in ``query`` (zenoh thread)."""
         if self._owner.closed:
-            return []
+            return False
         params = ";".join(f"{k}={urllib.parse.quote(str(v), safe='')}"  # zenoh separates parameters by ';'
-                          for k, v in (("stream", stream_id), ("from", first), ("to", "" if last is None else last)))
-        envelopes = []
+                          for k, v in (("stream", query.stream), ("from", query.first),
+                                       ("to", "" if query.last is None else query.last)))
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                query.replies.append(Envelope(_schema_of(reply.ok.encoding), data=reply.ok.payload.to_bytes()))
+
         try:
-            replies = self._owner._session.get(f"{self._owner._resend_key(self.topic)}?{params}",
-                                               target=zenoh.QueryTarget.ALL,
-                                               consolidation=zenoh.ConsolidationMode.NONE,
-                                               timeout=RECOVER_TIMEOUT_S)
-            for reply in replies:
-                if reply.ok is not None:
-                    envelopes.append(Envelope(_schema_of(reply.ok.encoding), data=reply.ok.payload.to_bytes()))
+            self._owner._session.get(f"{self._owner._resend_key(self.topic)}?{params}",
+                                     zenoh.handlers.Callback(on_reply, query.done.set),
+                                     target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                                     timeout=RECOVER_TIMEOUT_S,
+                                     # the replies take the query's QoS: never dropped, and ahead of bulk data
+                                     congestion_control=zenoh.CongestionControl.BLOCK,
+                                     priority=zenoh.Priority.INTERACTIVE_HIGH)
         except zenoh.ZError as e:
-            logger.warning("topic %r: resend query for %r failed: %s", self.topic, stream_id, e)
-        return envelopes
+            logger.warning("topic %r: resend query for %r failed: %s", self.topic, query.stream, e)
+            return False
+        return True
 
     def close(self) -> None:
         if self.closed:
