@@ -65,7 +65,8 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
             for t, T in poses:
                 writer.write(t, T)
             # the answer carries the packet's sequence number: the frontend matches request and reply
-            transport.publish(TOPIC_STATE, replace(state, header=Header(TOPIC_STATE, msg.header.seq, msg.header.stamp)))
+            transport.publish(TOPIC_STATE, replace(state, header=Header(TOPIC_STATE, msg.header.seq, msg.header.stamp)),
+                              seq=msg.header.seq)
             life.touch()  # a long solve (the global phase) was work, not idleness: the idle clock starts now
             handled += 1
             life.report_progress(handled)

@@ -24,6 +24,24 @@ DOWNSTREAM = "backend"
 STATE_TIMEOUT_S = 120.0  # one backend solve; far above the seconds it takes
 
 
+def await_state(states, life: Lifecycle, seq: int, timeout_s: float = STATE_TIMEOUT_S):
+    """The backend's state answering packet ``seq`` from the ``states`` subscription; older states are stale
+    and dropped. Raises DownstreamFailure if the backend dies or reports an error, or if no answer comes
+    within ``timeout_s`` of the packet or of the backend's last status (its heartbeats during a long solve
+    extend the wait)."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        st = states.recv(timeout=life.poll_s)
+        if st is None:
+            life.check_downstream()
+            t_end = max(t_end, life.heard.get(DOWNSTREAM, float("-inf")) + timeout_s)
+            continue
+        if st.header.seq == seq:
+            return st
+        log.debug("dropping a stale state (seq %d, waiting for %d)", st.header.seq, seq)
+    raise DownstreamFailure(f"no state from the backend for packet {seq} within {timeout_s:.0f} s")
+
+
 def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFrontendConfig | None = None,
                      idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0,
                      state_timeout_s: float = STATE_TIMEOUT_S, use_depth: bool = False,
@@ -38,20 +56,8 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
         raise TimeoutError(f"frontend: no subscriber on '{TOPIC_FACTORS}' after {wait_subscribers_s:.0f} s")
 
     def exchange(packet):
-        transport.publish(TOPIC_FACTORS, packet)
-        t_end = time.monotonic() + state_timeout_s
-        while time.monotonic() < t_end:
-            st = states.recv(timeout=life.poll_s)
-            if st is None:
-                life.check_downstream()
-                # a backend that says it is working (a long global solve) gets the timeout from then on
-                t_end = max(t_end, life.heard.get(DOWNSTREAM, float("-inf")) + state_timeout_s)
-                continue
-            if st.header.seq == packet.header.seq:
-                return st
-            log.debug("dropping a stale state (seq %d, waiting for %d)", st.header.seq, packet.header.seq)
-        raise DownstreamFailure(f"no state from the backend for packet {packet.header.seq} within "
-                                f"{state_timeout_s:.0f} s")
+        seq = transport.publish(TOPIC_FACTORS, packet)
+        return await_state(states, life, seq, state_timeout_s)
 
     session = DviFrontendSession(fe, exchange, heartbeat=life.heartbeat)
     done = keyframes = 0

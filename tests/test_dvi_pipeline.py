@@ -445,3 +445,61 @@ def test_keyframe_flow_reaches_the_frontend_process(tmp_path):
     bad = argv[:argv.index("--keyframe-flow") + 1] + ["-1"] + argv[argv.index("--keyframe-flow") + 2:]
     r = _frontend_process(bad)
     assert r.returncode == 2 and "finite number >= 0" in r.stderr, r.stderr
+
+
+def _state(seq: int):
+    from dvi_common.payloads import Header, StatePayload
+
+    return StatePayload(Header("state", seq, 0.0), np.arange(1), np.zeros(1), np.eye(4)[None], np.zeros((1, 3)),
+                        np.zeros((1, 3)), np.zeros((1, 3)))
+
+
+@pytest.mark.parametrize("case", ["heartbeats_then_answer", "stale_then_answer", "silent", "error"])
+def test_frontend_state_wait(case, monkeypatch):
+    """The frontend's wait for the backend's answer to a packet: a backend that heartbeats through a solve
+    longer than the timeout is waited for, stale answers are dropped, a silent or failed backend ends the
+    wait with DownstreamFailure (threaded in-memory transport, the backend a thread)."""
+    import threading
+    import time
+
+    from dvi_common.pipeline import lifecycle
+    from dvi_common.pipeline.lifecycle import ERROR, DownstreamFailure, Lifecycle
+    from dvi_common.transport import InMemoryTransport
+    from dvi_common.transport.base import TOPIC_STATE
+    from frontend.dvi_node import await_state
+
+    monkeypatch.setattr(lifecycle, "HEARTBEAT_EVERY_S", 0.0)
+    timeout_s = 0.3
+    t = InMemoryTransport()
+    frontend = Lifecycle(t, "frontend", downstream=("backend",))
+    backend = Lifecycle(t, "backend", upstream="frontend")
+    states = t.subscribe(TOPIC_STATE)
+
+    def backend_work():
+        if case == "heartbeats_then_answer":
+            t_end = time.monotonic() + 3 * timeout_s  # a solve three timeouts long, announced as it goes
+            while time.monotonic() < t_end:
+                backend.heartbeat()
+                time.sleep(0.05)
+            t.publish(TOPIC_STATE, _state(7), seq=7)
+        elif case == "stale_then_answer":
+            t.publish(TOPIC_STATE, _state(6), seq=6)
+            t.publish(TOPIC_STATE, _state(7), seq=7)
+        elif case == "error":
+            backend.announce(ERROR, 0, "solver failed")
+
+    worker = threading.Thread(target=backend_work)
+    worker.start()
+    t0 = time.monotonic()
+    try:
+        if case in ("silent", "error"):
+            with pytest.raises(DownstreamFailure, match="no state" if case == "silent" else "solver failed"):
+                await_state(states, frontend, 7, timeout_s)
+            if case == "silent":
+                assert time.monotonic() - t0 >= timeout_s
+        else:
+            assert await_state(states, frontend, 7, timeout_s).header.seq == 7
+            if case == "heartbeats_then_answer":
+                assert time.monotonic() - t0 >= 3 * timeout_s
+    finally:
+        worker.join()
