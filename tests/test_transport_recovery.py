@@ -187,3 +187,45 @@ def test_a_slow_resend_answer_never_blocks_a_zero_timeout_recv(pair, monkeypatch
             got.append(m.header.seq)
         time.sleep(0.01)
     assert got == [1, 2] and longest < 0.1
+
+
+def test_recv_state_machine_drains_during_a_query_and_counts_only_real_losses(monkeypatch):
+    """The subscription's side alone, deterministic: an in-memory subscription with a fake resend query the
+    test answers by hand."""
+    import time
+
+    from dvi_common.transport import InMemoryTransport
+    from dvi_common.transport.base import Envelope
+
+    t = InMemoryTransport()
+    sub = t.subscribe("status")
+    queries = []
+    monkeypatch.setattr(sub, "recovers", True)
+    monkeypatch.setattr(sub, "_query", lambda q: queries.append(q) or True)
+    sub.recover_idle_s = 0.2
+
+    def stamped(seq):
+        return StatusPayload(Header("status", seq, 0.0), "a", "running", "")
+
+    t.publish("status", status(0), seq=0)
+    assert sub.recv(0).header.seq == 0
+    t.publish("status", status(2), seq=2)  # 1 lost
+    assert sub.recv(0) is None and len(queries) == 1 and (queries[0].first, queries[0].last) == (1, 1)
+    t.publish("status", status(3), seq=3)
+    t.publish("status", status(4), seq=4)
+    assert sub.recv(0) is None and sub.pending() == 0  # drained while the query runs, nothing handed out early
+    queries[0].replies.append(Envelope(None, payload=stamped(1)))
+    queries[0].done.set()
+    assert [sub.recv(0).header.seq for _ in range(4)] == [1, 2, 3, 4]
+    assert sub.recovered == 1 and sub.gaps == 0 and sub.received == 5
+
+    t0 = time.monotonic()
+    while len(queries) < 2 and time.monotonic() - t0 < RECV_TIMEOUT_S:  # quiet: a tail query goes out
+        assert sub.recv(0.05) is None
+    assert (queries[1].first, queries[1].last) == (5, None) and time.monotonic() - t0 >= sub.recover_idle_s
+    t.publish("status", status(5), seq=5)  # arrives while the tail query runs ...
+    assert sub.recv(0) is None
+    queries[1].replies.append(Envelope(None, payload=stamped(5)))  # ... and is in its answer too
+    queries[1].done.set()
+    assert sub.recv(0).header.seq == 5 and sub.recv(0) is None
+    assert sub.recovered == 1 and sub.duplicates == 0 and sub.received == 6  # not counted as lost

@@ -180,6 +180,8 @@ class Subscription(ABC):
             elif self._backlog:
                 self._admit(self._backlog.popleft())
                 continue
+            if self._pending is not None and self._drain_into_backlog():
+                continue  # everything queued moved on: the query's answer is behind it on the link
             remaining = None if deadline is None else max(0.0, deadline - now)
             wait = remaining
             cap = QUERY_POLL_S if self._pending is not None else self.recover_idle_s if tail else None
@@ -188,7 +190,7 @@ class Subscription(ABC):
             envelope = self._get(wait)
             if envelope is None:
                 if self._empty_since is None:
-                    self._empty_since = time.monotonic()
+                    self._empty_since = now  # empty since before this wait
                 if tail and self._pending is None:
                     self._maybe_query_tail()
                 if cap is None or (deadline is not None and time.monotonic() >= deadline):
@@ -204,6 +206,17 @@ class Subscription(ABC):
             if not self._ready and deadline is not None and time.monotonic() >= deadline:
                 return None
         return None
+
+    def _drain_into_backlog(self) -> bool:
+        """Move whatever is queued into the backlog without waiting; True if anything was."""
+        moved = False
+        while (envelope := self._get(0.0)) is not None:
+            moved = True
+            self._empty_since = None
+            payload = self._decode(envelope)
+            if payload is not None:
+                self._backlog.append(payload)
+        return moved
 
     def _decode(self, envelope: Envelope) -> Any | None:
         """The payload of one envelope; None (logged, counted in ``rejected``) if it is malformed."""
@@ -251,11 +264,15 @@ class Subscription(ABC):
     def _finish_query(self) -> None:
         """Queue what the query recovered, in order, then the message that revealed the gap."""
         query, self._pending = self._pending, None
+        self._empty_since = None  # the next quiet-stream query waits a full idle period again
+        arrived = {p.header.seq for p in self._backlog if p.header.stream_id == query.stream}  # not lost after all
         found: dict[int, Any] = {}
         for envelope in list(query.replies):
             payload = self._decode(envelope)
-            if payload is not None and payload.header.stream_id == query.stream and query.wanted(payload.header.seq):
-                found[payload.header.seq] = payload
+            seq = None if payload is None else payload.header.seq
+            if payload is not None and payload.header.stream_id == query.stream and query.wanted(seq) \
+                    and seq not in arrived:
+                found[seq] = payload
         if query.last is not None:
             asked = query.last - query.first + 1
             logger.log(logging.WARNING if len(found) == asked else logging.ERROR,
@@ -271,7 +288,8 @@ class Subscription(ABC):
         if query.trigger is not None:
             self._deliver(query.trigger)  # a part not recovered stays a gap, logged by the tracker
         elif not found:  # asked in vain: ask this stream less often until it sends again
-            wait = min(2.0 * self._tail_wait.get(query.stream, self.recover_idle_s or 0.0), TAIL_BACKOFF_MAX_S)
+            idle = self.recover_idle_s or 0.0
+            wait = max(idle, min(2.0 * self._tail_wait.get(query.stream, idle), TAIL_BACKOFF_MAX_S))
             self._tail_wait[query.stream] = wait
             self._tail_next[query.stream] = time.monotonic() + wait
 

@@ -113,6 +113,10 @@ class ZenohConfig:
     history_bytes: int = HISTORY_BYTES
     recover_idle_s: float | None = DEFAULT_RECOVER_IDLE_S
 
+    def __post_init__(self):
+        if self.recover_idle_s is not None and not self.recover_idle_s > 0:
+            raise ValueError(f"recover_idle_s must be > 0 s or None, got {self.recover_idle_s}")
+
     def to_zenoh(self) -> zenoh.Config:
         """The zenoh.Config this describes (peer mode, multicast scouting off unless the file says)."""
         check_topic(self.namespace)
