@@ -229,3 +229,27 @@ def test_recv_state_machine_drains_during_a_query_and_counts_only_real_losses(mo
     queries[1].done.set()
     assert sub.recv(0).header.seq == 5 and sub.recv(0) is None
     assert sub.recovered == 1 and sub.duplicates == 0 and sub.received == 6  # not counted as lost
+
+
+def test_quiet_counts_only_while_the_caller_keeps_looking(monkeypatch):
+    """A consumer busy for longer than the idle time between two polls (a long solve) has not watched its
+    queue: its first poll after the work must not ask for 'lost' messages that are merely late."""
+    import time
+
+    from dvi_common.transport import InMemoryTransport
+    from dvi_common.transport.recovery import OBSERVATION_GAP_S
+
+    t = InMemoryTransport()
+    sub = t.subscribe("status")
+    queries = []
+    monkeypatch.setattr(sub, "recovers", True)
+    monkeypatch.setattr(sub, "_query", lambda q: queries.append(q) or True)
+    sub.recover_idle_s = 0.2
+    t.publish("status", status(0))
+    assert sub.recv(0).header.seq == 0 and sub.recv(0) is None  # queue seen empty
+    time.sleep(max(3 * sub.recover_idle_s, 2 * OBSERVATION_GAP_S))  # away, busy elsewhere
+    assert sub.recv(0) is None and not queries
+    t0 = time.monotonic()
+    while not queries and time.monotonic() - t0 < RECV_TIMEOUT_S:  # now looking: quiet for real
+        sub.recv(0.02)
+    assert queries and time.monotonic() - t0 >= sub.recover_idle_s

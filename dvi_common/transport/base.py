@@ -32,7 +32,14 @@ from dvi_common.payloads import (
 
 from . import codec
 from .errors import MalformedMessage, TransportError
-from .recovery import QUERY_POLL_S, RECOVER_TIMEOUT_S, TAIL_BACKOFF_MAX_S, PendingQuery, RecoveredKeys
+from .recovery import (
+    OBSERVATION_GAP_S,
+    QUERY_POLL_S,
+    RECOVER_TIMEOUT_S,
+    TAIL_BACKOFF_MAX_S,
+    PendingQuery,
+    RecoveredKeys,
+)
 from .sequence import SequenceCounter, SequenceTracker
 
 logger = logging.getLogger(__name__)
@@ -116,6 +123,7 @@ class Subscription(ABC):
         self._pending: PendingQuery | None = None
         self._recovered_keys = RecoveredKeys()
         self._empty_since: float | None = None  # when the queue was first seen empty (reset by an arrival)
+        self._last_exit = float("-inf")  # when recv last returned
         self._tail_next: dict[str, float] = {}  # stream -> earliest time of its next quiet-stream query
         self._tail_wait: dict[str, float] = {}  # stream -> current wait between quiet-stream queries
 
@@ -164,8 +172,17 @@ class Subscription(ABC):
         resend query for the missing ones, and a stream quiet for ``recover_idle_s`` (when set) is asked for
         anything after its last message (a lost last message shows no jump). Queries never block: messages
         that arrive meanwhile wait, and everything is handed out in sequence order once the query is over
-        (at most RECOVER_TIMEOUT_S). The late original of a recovered message is dropped.
+        (at most RECOVER_TIMEOUT_S). The late original of a recovered message is dropped. The quiet period
+        counts only while the caller keeps looking (recv calls at most OBSERVATION_GAP_S apart).
         """
+        if time.monotonic() - self._last_exit > OBSERVATION_GAP_S:
+            self._empty_since = None  # the caller was away: the queue was not watched meanwhile
+        try:
+            return self._recv(timeout)
+        finally:
+            self._last_exit = time.monotonic()
+
+    def _recv(self, timeout: float | None) -> Any | None:
         deadline = None if timeout is None else time.monotonic() + max(0.0, timeout)
         tail = self.recovers and self.recover_idle_s is not None
         while not self.closed:

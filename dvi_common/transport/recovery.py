@@ -15,6 +15,10 @@ RECOVER_TIMEOUT_S = 1.0  # a resend query's answer; well under the link lease (3
 QUERY_POLL_S = 0.005  # how often recv looks at a running query
 TAIL_BACKOFF_MAX_S = 16.0  # a stream asked in vain is asked again after 2x the wait, up to this
 RECOVERED_KEPT = 1024  # recovered seqs remembered per stream, so that their late originals are dropped
+# A consumer away longer than this between recv calls was not watching its queue: the quiet period starts
+# again. (A process busy in a long solve that holds the GIL also keeps zenoh's thread from queueing what has
+# already arrived, so "empty for 2 s" must be 2 s of looking, not 2 s since the last look.)
+OBSERVATION_GAP_S = 0.5
 
 
 @dataclass
