@@ -112,6 +112,7 @@ def test_the_late_original_of_a_recovered_message_is_dropped(pair, monkeypatch):
     assert sub.recv(RECV_TIMEOUT_S).header.seq == 3
     assert sub.recv(TAIL_IDLE_S) is None
     assert sub.duplicates == 0 and sub.received == 4
+    assert sub.recovered == 1 and sub.late_originals == 1
 
 
 def test_a_message_evicted_from_the_history_stays_a_reported_gap(pair, monkeypatch, caplog):

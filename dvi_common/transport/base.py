@@ -105,6 +105,8 @@ class Subscription(ABC):
     Attributes:
         topic: the topic; kind: the expected MessageKind.
         received: payloads handed out; rejected: malformed / wrong-type messages dropped with an error.
+        recovered: messages fetched again from their publisher; late_originals: originals of recovered
+        messages that turned up afterwards (dropped), so those messages were late, not lost.
         tracker: the SequenceTracker (``gaps``, ``duplicates`` are shortcuts to it).
     """
 
@@ -115,6 +117,7 @@ class Subscription(ABC):
         self.received = 0
         self.rejected = 0
         self.recovered = 0
+        self.late_originals = 0
         self.tracker = SequenceTracker(f"subscription {topic!r}")
         self.closed = False
         self.recover_idle_s: float | None = None  # ask quiet streams for later messages after this long
@@ -263,7 +266,9 @@ class Subscription(ABC):
         """Sequence-check one payload: queue it, drop it (late original), or hold it behind a resend query."""
         stream, seq = payload.header.stream_id, payload.header.seq
         if self._recovered_keys.holds(stream, seq):
-            logger.debug("topic %r: late original of recovered message %s/%d dropped", self.topic, stream, seq)
+            self.late_originals += 1
+            logger.info("topic %r: the original of recovered message %s/%d arrived after all (late, not lost); "
+                        "dropped", self.topic, stream, seq)
             return
         state = self.tracker.streams.get(stream)
         if self.recovers and state is not None and seq > state.last + 1 and \
