@@ -43,15 +43,26 @@ def dvi_run_resolution(train_width: int, train_height: int) -> tuple[int, int]:
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from dvi_common.synth.asl_writer import write_asl
-    from dvi_common.synth.generator import DEFAULT_DURATION_S, SynthConfig
+    from dvi_common.synth.generator import DEFAULT_DURATION_S, FLIGHT_Z_M, SynthConfig, flight_shape_problem
 
     if args.width <= 0 or args.height <= 0 or (args.duration is not None
                                                 and not (math.isfinite(args.duration) and args.duration > 0)):
         raise DataError("width, height and duration must be positive")
     # a replay runs the whole recording unless told otherwise; a random flight lasts the default
     duration = args.duration if args.duration is not None or args.replay else DEFAULT_DURATION_S
+    shape = {}
+    if args.flight_z is not None:
+        shape["flight_z"] = tuple(args.flight_z)
+    if args.camera_pitch:
+        shape["camera_pitch"] = math.radians(args.camera_pitch)
+    if shape and args.replay:
+        raise DataError("--flight-z and --camera-pitch shape random flights; a replay flies its recording")
+    problem = flight_shape_problem(shape.get("flight_z", FLIGHT_Z_M), shape.get("camera_pitch", 0.0))
+    if problem:
+        raise DataError(problem)
     cfg = SynthConfig(seed=args.seed, duration=duration, motion=args.motion, stereo=args.stereo,
-                      width=args.width, height=args.height, replay=args.replay, replay_camera=args.replay_camera)
+                      width=args.width, height=args.height, replay=args.replay, replay_camera=args.replay_camera,
+                      **shape)
     mav0 = write_asl(cfg, args.out, workers=args.workers, progress=not args.quiet)
     print(f"wrote {mav0}")
     return 0
@@ -138,7 +149,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     bad_size = stride_error(args.resolution, ENCODER_STRIDE) if args.resolution is not None else None
     if bad_size:
         raise DataError(f"eval-clips: {bad_size}")
-    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu)
+    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu,
+                  variety=args.variety)
     if args.fm_gate_px is not None:
         values["fm_gate_px"] = args.fm_gate_px
     if args.weights:
@@ -161,7 +173,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     res["dataset"] = args.dataset
     res["resolution"] = f"{s.width}x{s.height}"
     if args.dataset == "synthetic":
-        res["split"], res["first_seed"] = args.split, seed0
+        res["split"], res["first_seed"], res["variety"] = args.split, seed0, args.variety
     if args.json:
         print(json.dumps(res))
     else:
@@ -351,6 +363,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return cmd_run(build_parser().parse_args(["run", str(seq_dir), *argv]))
 
 
+WORLD_VARIETY_NAMES = ("standard", "wide")  # dvi_common.synth.generator.WORLD_VARIETIES (not imported: cheap --help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dvi-slam", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -370,6 +385,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--replay-camera", default=None, metavar="SENSOR_YAML",
                    help="cam0 sensor.yaml of the recording's rig when the recording has no cam0 folder")
     s.add_argument("--stereo", action="store_true", help="also render cam1")
+    s.add_argument("--flight-z", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="random flights: heights over the floor, m (default 0.9 1.9)")
+    s.add_argument("--camera-pitch", type=float, default=0.0, metavar="DEG",
+                   help="random flights: cam0's mount pitched down by this many degrees (default 0: level)")
     s.add_argument("--width", type=int, default=376)
     s.add_argument("--height", type=int, default=240)
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all CPUs)")
@@ -471,6 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--split", choices=["held-out", "validation"], default="held-out",
                    help="synthetic seeds: held-out (from 10,000,000: report these) or validation (from "
                         "5,000,000: for choosing between checkpoints); neither is ever trained on")
+    c.add_argument("--variety", choices=WORLD_VARIETY_NAMES, default="standard",
+                   help="synthetic clips: the world family (wide adds low passes over the floor, a camera "
+                        "pitched down and larger rooms; training option world_variety)")
     c.set_defaults(func=cmd_eval_clips)
 
     x = sub.add_parser("export-onnx", help="export a checkpoint's encoders and update operator to ONNX")

@@ -38,6 +38,7 @@ class ClipEvalSettings:
     fm_base: float = 1.0
     fm_gate_px: float = FM_BASIN_PX
     imu_mode: str = "off"
+    variety: str = "standard"  # synthetic clips: the world family (dvi_common.synth.generator.WORLD_VARIETIES)
 
     @property
     def with_imu(self) -> bool:
@@ -112,7 +113,8 @@ def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu
 
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:
     """Held-out synthetic clips (seeds from HELD_OUT_SEED_START, never used for training)."""
-    return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.fixed_poses, s.with_imu)
+    return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.fixed_poses, s.with_imu,
+                           variety=s.variety)
             for k in range(s.clips)]
 
 

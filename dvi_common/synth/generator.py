@@ -42,6 +42,19 @@ CLIP_BLUR_SIGMA_MAX = 1.2  # pixels at the clip resolution
 CLIP_EXPOSURE_JITTER_MAX = 0.08
 EXPOSURE_STREAM = 1_000  # spawn key of the per-frame gain stream (camera streams use 0, 1)
 FLOW_PAIR_MAX_FACTOR = 2.0  # no consecutive pair may move more than this times the target flow
+FLIGHT_Z_M = (0.9, 1.9)  # the standard flight's heights (m above the floor)
+ROOM_MARGIN_M = (1.2, 3.0)  # the standard room's extra half-extent beyond the flight zone and its clearance
+MIN_FLIGHT_Z_M = 0.1  # lowest flight height: the camera hangs 2 cm below the body and must stay above the floor
+MAX_CAMERA_PITCH_RAD = 1.4  # a mount pitched further would look (nearly) straight down or up
+WORLD_VARIETIES = ("standard", "wide")
+"""Training-world families: ``standard`` (every committed checkpoint before session 25), ``wide`` adds low
+passes over the floor, a camera mount pitched down and rooms up to about four times larger (what a MAV's
+flight shows and our standard worlds do not; README, "Clips of the flight")."""
+WIDE_FLIGHT_LOW_M = (0.3, 1.2)  # wide worlds: lowest flight height drawn from here
+WIDE_FLIGHT_SPAN_M = (0.3, 1.0)  # ... and the band of heights above it
+WIDE_PITCHED_PROB = 0.5  # wide worlds: share with the camera mount pitched down
+WIDE_PITCH_MAX_RAD = 0.6  # ... by up to this much (34 deg)
+WIDE_ROOM_MARGIN_MAX_M = 9.0  # wide worlds: extra half-extent drawn up to this
 _STREAMS = ("scene", "trajectory", "imu", "image", "exposure")
 DEFAULT_DURATION_S = 30.0
 
@@ -65,18 +78,35 @@ class SynthConfig:
     exposure_jitter: float = 0.0  # std of a per-frame relative gain (auto-exposure flicker)
     replay: str | None = None  # a recorded flight (ASL folder with imu0 + ground truth) instead of a random one
     replay_camera: str | None = None  # cam0 sensor.yaml of the recording's rig, when the recording has none
+    flight_z: tuple[float, float] = FLIGHT_Z_M  # (low, high) heights of a synthetic flight, m
+    camera_pitch: float = 0.0  # rad: cam0's mount pitched down about the body y axis (0: looking level)
+    room_margin: tuple[float, float] = ROOM_MARGIN_M  # range of the room's extra half-extent, m
+
+
+def flight_shape_problem(flight_z: tuple[float, float], camera_pitch: float) -> str | None:
+    """What is wrong with a random flight's heights (m) and camera pitch (rad), or None."""
+    low, high = (float(v) for v in flight_z)
+    if not (MIN_FLIGHT_Z_M <= low <= high and np.isfinite(high)):
+        return f"flight heights want {MIN_FLIGHT_Z_M} <= low <= high (m), got {low:g} {high:g}"
+    if not abs(camera_pitch) < MAX_CAMERA_PITCH_RAD:
+        return f"camera pitch must be within +-{np.degrees(MAX_CAMERA_PITCH_RAD):.0f} deg, got {np.degrees(camera_pitch):g}"
+    return None
 
 
 def _streams(seed: int) -> dict[str, np.random.SeedSequence]:
     return dict(zip(_STREAMS, np.random.SeedSequence(seed).spawn(len(_STREAMS))))
 
 
-def rig_cameras(width: int, height: int, stereo: bool, T_bc0: np.ndarray | None = None) -> list[PinholeCamera]:
+def rig_cameras(width: int, height: int, stereo: bool, T_bc0: np.ndarray | None = None,
+                pitch: float = 0.0) -> list[PinholeCamera]:
     """Ideal (undistorted, rectified) cameras of the synthetic rig; ``T_bc0`` (4,4) overrides cam0's
-    body-from-camera (a replayed recording's rig)."""
+    body-from-camera (a replayed recording's rig); else ``pitch`` (rad) tilts the mount down about body y."""
     f = HFOV_FOCAL_RATIO * width
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
-    T_bc0 = make_T(R_BODY_CAM, T_BODY_CAM0_OFFSET) if T_bc0 is None else T_bc0
+    if T_bc0 is None:
+        c, s = np.cos(pitch), np.sin(pitch)
+        R_pitch = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # +pitch turns body x towards -z
+        T_bc0 = make_T(R_pitch @ R_BODY_CAM, T_BODY_CAM0_OFFSET)
     cams = [PinholeCamera("cam0", width, height, f, f, cx, cy, np.zeros(4), T_bc0)]
     if stereo:
         T_bc1 = T_bc0 @ make_T(np.eye(3), [STEREO_BASELINE_M, 0.0, 0.0])
@@ -110,10 +140,15 @@ class SyntheticWorld:
         else:
             if config.duration is None:
                 raise ValueError("a synthetic flight needs a duration (None is for a replay only)")
+            problem = flight_shape_problem(config.flight_z, config.camera_pitch)
+            if problem:
+                raise ValueError(problem)
+            z = tuple(config.flight_z)
             self.trajectory = SmoothTrajectory(np.random.default_rng(s["trajectory"]), config.motion,
-                                               max_radius=FLIGHT_RADIUS_M)
-            self.scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M)
-            self.cameras = rig_cameras(config.width, config.height, config.stereo)
+                                               max_radius=FLIGHT_RADIUS_M, z_range=z)
+            self.scene = random_scene(np.random.default_rng(s["scene"]), self.bank, FLIGHT_RADIUS_M, z,
+                                      room_margin=tuple(config.room_margin))
+            self.cameras = rig_cameras(config.width, config.height, config.stereo, pitch=config.camera_pitch)
         self.exposure = float(np.random.default_rng(s["exposure"]).uniform(0.75, 1.25))
         self._image_seed = s["image"]
         self._rays = pixel_rays(config.width, config.height, self.cameras[0].K)
@@ -266,9 +301,24 @@ def pick_frame_step(X_w: np.ndarray, K: np.ndarray, T_wc: np.ndarray, n_frames: 
     return best
 
 
+def draw_world_shape(rng: np.random.Generator, variety: str) -> dict:
+    """SynthConfig fields (``flight_z``, ``camera_pitch``, ``room_margin``) of one training world of the
+    family ``variety`` (:data:`WORLD_VARIETIES`); ``standard`` draws nothing (its clips stay as they were)."""
+    if variety not in WORLD_VARIETIES:
+        raise ValueError(f"world variety must be one of {WORLD_VARIETIES}, got {variety!r}")
+    if variety == "standard":
+        return {}
+    low = float(rng.uniform(*WIDE_FLIGHT_LOW_M))
+    pitched = rng.random() < WIDE_PITCHED_PROB
+    pitch = float(rng.uniform(0.0, WIDE_PITCH_MAX_RAD))  # drawn either way: one draw count per world
+    return dict(flight_z=(low, low + float(rng.uniform(*WIDE_FLIGHT_SPAN_M))),
+                camera_pitch=pitch if pitched else 0.0,
+                room_margin=(ROOM_MARGIN_M[0], float(rng.uniform(ROOM_MARGIN_M[1], WIDE_ROOM_MARGIN_MAX_M))))
+
+
 def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 128,
                 motion: str | None = None, frame_step: int | None = None, noisy_imu: bool = True,
-                flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX) -> Clip:
+                flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard") -> Clip:
     """Render an ``n_frames`` clip from a fresh random world (scene, textures, motion all from ``seed``).
 
     Args:
@@ -277,6 +327,8 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
         frame_step: camera frames (at 20 Hz) between clip frames, or None to pick it by optical flow: a
             target mean flow is drawn from ``flow_range`` (grid pixels) and the smallest step (up to
             ``MAX_CLIP_FRAME_STEP``) whose first-pair flow reaches it is used.
+        variety: the world family (:func:`draw_world_shape`); its draws come after the standard ones, so a
+            seed's standard clip is the same as before the option.
     """
     rng = np.random.default_rng([seed, 7919])
     motion = motion or str(rng.choice(["slow", "fast"]))
@@ -284,11 +336,13 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
     max_step = frame_step or MAX_CLIP_FRAME_STEP
     noise_std, texture_seed = float(rng.uniform(0.5, 3.0)), int(rng.integers(0, 4))
     blur = float(rng.uniform(0.0, CLIP_BLUR_SIGMA_MAX)) if rng.random() < CLIP_BLUR_PROB else 0.0
+    jitter = float(rng.uniform(0.0, CLIP_EXPOSURE_JITTER_MAX))
+    start_frame = int(rng.integers(0, 8))
     cfg = SynthConfig(seed=seed, duration=(n_frames - 1) * max_step / 20.0 + 0.5, motion=motion, width=width,
                       height=height, image_noise_std=noise_std, texture_seed=texture_seed, blur_sigma=blur,
-                      exposure_jitter=float(rng.uniform(0.0, CLIP_EXPOSURE_JITTER_MAX)))
+                      exposure_jitter=jitter, **draw_world_shape(rng, variety))
     world = SyntheticWorld(cfg)
-    t_start = START_TIME_NS * 1e-9 + int(rng.integers(0, 8)) / cfg.camera_rate_hz
+    t_start = START_TIME_NS * 1e-9 + start_frame / cfg.camera_rate_hz
     first_images, first_depth = world.render_frame(0, t_start)
     K, T_bc = world.cameras[0].K, world.cameras[0].T_bc
     step = frame_step

@@ -57,7 +57,8 @@ def _footprint_radius(half: np.ndarray) -> float:
 
 
 def random_scene(rng: np.random.Generator, bank: TextureBank, flight_radius: float,
-                 flight_z: tuple[float, float] = (0.9, 1.9), low_texture_prob: float = 0.12) -> Scene:
+                 flight_z: tuple[float, float] = (0.9, 1.9), low_texture_prob: float = 0.12,
+                 room_margin: tuple[float, float] = (1.2, 3.0)) -> Scene:
     """Sample a room whose free central zone fits a camera path of radius ``flight_radius``.
 
     Args:
@@ -66,10 +67,11 @@ def random_scene(rng: np.random.Generator, bank: TextureBank, flight_radius: flo
         flight_radius: radius (m) of the cylinder the camera path stays in.
         flight_z: (low, high) heights of that cylinder.
         low_texture_prob: chance that a face gets a near-uniform texture.
+        room_margin: range (m) of the walls' distance beyond the flight zone and its clearance.
     """
     inner = flight_radius + OBJECT_CLEARANCE_M
-    hx = inner + rng.uniform(1.2, 3.0)
-    hy = inner + rng.uniform(1.2, 3.0)
+    hx = inner + rng.uniform(*room_margin)
+    hy = inner + rng.uniform(*room_margin)
     hz = rng.uniform(1.35, 1.8)
     hz = max(hz, 0.5 * (flight_z[1] + OBJECT_CLEARANCE_M))  # a tall flight (a replay) raises the ceiling
     centers = [np.array([0.0, 0.0, hz])]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX
+from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX, WORLD_VARIETIES
 
 from ..clip_solver import in_precision, resolve_net_dtype, run_clip, use_fast_layout
 from ..device import resolve_device
@@ -67,6 +67,7 @@ class TrainConfig:
     iters: int = 15
     edge_radius: int = 2
     flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX  # clips' mean consecutive flow, grid px (drawn per clip)
+    world_variety: str = "standard"  # synthetic training worlds: standard | wide (dvi_common.synth.generator.WORLD_VARIETIES)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
@@ -90,6 +91,8 @@ class TrainConfig:
 
     def __post_init__(self):
         self.flow_range = _flow_range(self.flow_range)
+        if self.world_variety not in WORLD_VARIETIES:
+            raise ValueError(f"world_variety must be one of {WORLD_VARIETIES}, got {self.world_variety!r}")
 
 
 WARMUP_FRACTION = 0.01
@@ -238,12 +241,13 @@ class Trainer:
             net_cfg = net_config_from(ck["net_config"])
             saved = ck.get("train_config", {})
             # runs from before the flow_range option drew their clips from the default range
-            saved = {**saved, "flow_range": tuple(saved.get("flow_range", CLIP_MEAN_FLOW_GRID_PX))}
+            saved = {**saved, "flow_range": tuple(saved.get("flow_range", CLIP_MEAN_FLOW_GRID_PX)),
+                     "world_variety": saved.get("world_variety", "standard")}  # so did those before world_variety
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
-                        "appearance_only", "flow_range"):  # what the run trains on: a resume keeps it
+                        "appearance_only", "flow_range", "world_variety"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -412,7 +416,7 @@ class Trainer:
             clip = self.sampler.clip(self.clip_seed(), self.n_fixed(), with_imu=vi)
         else:
             clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
-                                  with_imu=vi, flow_range=c.flow_range)
+                                  with_imu=vi, flow_range=c.flow_range, variety=c.world_variety)
         clip = clip.to(self.device)
         self.model.train()
         t_forward = self._clock()
