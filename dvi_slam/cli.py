@@ -150,7 +150,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     if bad_size:
         raise DataError(f"eval-clips: {bad_size}")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu,
-                  variety=args.variety)
+                  variety=args.variety, imu_bias=args.imu_bias)
     if args.fm_gate_px is not None:
         values["fm_gate_px"] = args.fm_gate_px
     if args.weights:
@@ -172,6 +172,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     res["averaged"] = bool(args.weights and not args.raw_weights and ck.get(EMA_KEY) is not None)
     res["dataset"] = args.dataset
     res["resolution"] = f"{s.width}x{s.height}"
+    if args.imu != "off" and args.dataset != "synthetic":
+        res["imu_bias"] = args.imu_bias
     if args.dataset == "synthetic":
         res["split"], res["first_seed"], res["variety"] = args.split, seed0, args.variety
     if args.json:
@@ -479,6 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "misfit; 0 turns the gate off (default: frontend.dba.FM_BASIN_PX)")
     c.add_argument("--imu", choices=["off", "fixed", "learned"], default="off",
                    help="IMU factor (first pose fixed instead of two)")
+    c.add_argument("--imu-bias", choices=["auto", "estimate", "zero"], default="auto",
+                   help="dataset clips with --imu: the bias they preintegrate at. auto: the ground truth's "
+                        "(EuRoC has it), else zero (a calibrated IMU); estimate: without one in the ground "
+                        "truth, the gyro bias from the ground-truth rotation; zero: always zero")
     c.add_argument("--json", action="store_true")
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     c.add_argument("--resolution", type=parse_resolution, default=None,

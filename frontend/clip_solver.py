@@ -208,6 +208,8 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
 
         vel = vel0.to(G0.dtype) if vel0 is not None else G0.new_zeros(G0.shape[0], 3)
         bias = G0.new_zeros(G0.shape[0], 6)
+        if imu.bias_prior_mean is not None:  # a known bias (ground truth): start there, as the prior does
+            bias = bias + imu.bias_prior_mean.to(G0)
         pair_edge = [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(G0.shape[0] - 1)]
     settings = settings or DbaSettings()
     intr = grid_intrinsics(intr_full)

@@ -39,6 +39,7 @@ class ClipEvalSettings:
     fm_gate_px: float = FM_BASIN_PX
     imu_mode: str = "off"
     variety: str = "standard"  # synthetic clips: the world family (dvi_common.synth.generator.WORLD_VARIETIES)
+    imu_bias: str = "auto"  # dataset IMU clips: auto | estimate | zero (IMU_BIAS_MODES)
 
     @property
     def with_imu(self) -> bool:
@@ -70,8 +71,9 @@ def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
     if len(ok) <= span:
         raise DataError(f"only {len(ok)} frames inside the ground-truth time range; a clip needs {span + 1}", path)
     starts = np.linspace(ok[0], ok[-1] - span, min(s.clips, len(ok) - span)).astype(int)
+    bias_at = clip_bias_source(seq, s.imu_bias) if s.with_imu else None
     return [sequence_clip(seq, st + np.arange(s.frames) * s.frame_step, s.fixed_poses, s.edge_radius, s.with_imu,
-                          path) for st in starts]
+                          path, bias_at) for st in starts]
 
 
 def frames_with_ground_truth(seq, path) -> np.ndarray:
@@ -84,9 +86,11 @@ def frames_with_ground_truth(seq, path) -> np.ndarray:
     return np.nonzero((seq.frame_times >= gt.t[0]) & (seq.frame_times <= gt.t[-1]))[0]
 
 
-def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu: bool, path) -> ClipTensors:
+def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu: bool, path,
+                  bias_at=None) -> ClipTensors:
     """The clip of frames ``idx`` of an open sequence (first camera): images, GT poses, depth when the
-    dataset has it, and preintegrated IMU terms when ``with_imu``."""
+    dataset has it, and preintegrated IMU terms when ``with_imu``, at the bias ``bias_at(t)`` gives for the
+    clip start (default: the ground truth's where it carries one, e.g. EuRoC; else zero)."""
     from dvi_common.errors import DataError
 
     gt, cam = seq.ground_truth, seq.camera
@@ -107,8 +111,76 @@ def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu
             p0 = interpolate_poses(np.clip(seq.frame_times[idx] - dt, gt.t[0], gt.t[-1]), gt.t, gt.T)[:, :3, 3]
             vel = (p1 - p0) / (2 * dt)
         add_imu_terms(ct, seq.frame_times[idx], T_wc[0], cam.T_bc, seq.imu, seq.imu_noise, vel,
-                      np.array([0.0, 0.0, -GRAVITY_MAGNITUDE]))
+                      np.array([0.0, 0.0, -GRAVITY_MAGNITUDE]),
+                      (bias_at or (lambda t: ground_truth_bias(gt, t)))(float(seq.frame_times[idx[0]])))
     return ct
+
+
+IMU_BIAS_MODES = ("auto", "estimate", "zero")
+"""Where dataset clips take the IMU bias from: ``auto`` the ground truth's where it has one, else zero (a
+calibrated IMU); ``estimate`` the same, but without one the gyro bias is estimated from the ground-truth
+rotation (:func:`gyro_bias_from_rotation`; accelerometer bias zero); ``zero`` always zero."""
+BIAS_WINDOW_S = 1.0  # gyro bias estimate: windows of this length
+BIAS_PASSES = 3  # ... and relinearisations of its least-squares solve
+
+
+def gyro_bias_from_rotation(seq, window: float = BIAS_WINDOW_S, passes: int = BIAS_PASSES) -> np.ndarray:
+    """Constant gyro bias (3,) rad/s of a sequence from its ground-truth rotation (body = IMU frame).
+
+    Per window the gyro is preintegrated at the current estimate; the rotation misfit against the ground
+    truth, ``Log(dR_gt^T dR)``, is linear in the bias through the preintegration's bias Jacobian ``J_Rg``, so
+    every window gives three equations; a least-squares solve over all windows, relinearised ``passes``
+    times, gives the bias."""
+    from scipy.spatial.transform import Rotation
+
+    from dvi_common.errors import DataError
+    from dvi_common.geometry import interpolate_poses
+
+    from .imu_torch import preintegrate
+
+    gt, imu, noise = seq.ground_truth, seq.imu, seq.imu_noise
+    lo, hi = max(gt.t[0], imu.t[0]), min(gt.t[-1], imu.t[-1])
+    starts = np.arange(lo, hi - window, window)
+    if len(starts) == 0:
+        raise DataError(f"no {window:g} s window with ground truth and IMU samples to estimate the gyro bias")
+    R_gt = interpolate_poses(np.concatenate([starts, starts + window]), gt.t, gt.T)[:, :3, :3]
+    b = np.zeros(3)
+    dens = (noise.gyro_noise_density, noise.accel_noise_density, noise.gyro_random_walk, noise.accel_random_walk) \
+        if noise is not None else (1e-3, 1e-2, 1e-5, 1e-4)  # the covariance is not used here
+    for _ in range(passes):
+        rows, rhs = [], []
+        for k, t0 in enumerate(starts):
+            d = preintegrate(imu.t, imu.gyro, imu.accel, float(t0), float(t0 + window),
+                             np.concatenate([b, np.zeros(3)]), *dens)
+            rel_gt = R_gt[k].T @ R_gt[len(starts) + k]
+            # dR(b + db) ~ dR(b) Exp(J_Rg db): the misfit r(db) = Log(rel_gt^T dR) + J_Rg db
+            rows.append(d.J_Rg.numpy())
+            rhs.append(-Rotation.from_matrix(rel_gt.T @ d.dR.numpy()).as_rotvec())
+        db, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+        b = b + db
+    return b
+
+
+def clip_bias_source(seq, mode: str):
+    """``bias(t)`` -> (6,) or None for the clips of ``seq`` under an IMU_BIAS_MODES ``mode``."""
+    if mode not in IMU_BIAS_MODES:
+        raise ValueError(f"imu bias mode must be one of {IMU_BIAS_MODES}, got {mode!r}")
+    gt = seq.ground_truth
+    if mode == "zero":
+        return lambda t: None
+    if mode == "estimate" and ground_truth_bias(gt, float(gt.t[0])) is None:
+        b = np.concatenate([gyro_bias_from_rotation(seq), np.zeros(3)])
+        return lambda t: b
+    return lambda t: ground_truth_bias(gt, t)
+
+
+def ground_truth_bias(gt, t: float) -> np.ndarray | None:
+    """The ground truth's ``[gyro, accel]`` bias (6,) at time ``t`` (EuRoC ground truth carries it), or None
+    where it has none (a replay's recorded IMU: unknown)."""
+    if gt.gyro_bias is None or gt.accel_bias is None:
+        return None
+    b = np.array([np.interp(t, gt.t, col) for col in np.hstack([gt.gyro_bias, gt.accel_bias]).T])
+    return b if np.isfinite(b).all() else None
 
 
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:

@@ -99,3 +99,64 @@ def test_train_cli_on_recorded_data(recordings, tmp_path):
     assert r.returncode == 0, r.stderr
     rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
     assert len(rows) == 2 and (tmp_path / "run" / "last.pt").is_file()
+
+
+def test_visual_inertial_clips_preintegrate_at_the_ground_truth_bias(recordings):
+    """A recording whose ground truth carries the IMU bias (EuRoC does): its clips preintegrate at that bias
+    and start the solver there, so a gyro bias of 0.08 rad/s (EuRoC-sized) leaves the rotation deltas right."""
+    from scipy.spatial.transform import Rotation
+
+    from dvi_common.data.open import open_sequence
+    from frontend.evaluate_clips import ground_truth_bias, sequence_clip
+
+    seq = open_sequence(str(recordings / "seq21"), stereo=False, resolution=(64, 48))
+    gt = seq.ground_truth
+    assert gt.gyro_bias is not None and ground_truth_bias(gt, float(seq.frame_times[3])) is not None
+    b = np.array([0.0, 0.02, 0.08])
+    seq.imu.gyro = seq.imu.gyro + b
+    idx = np.arange(3, 19, 5)  # 0.25 s apart: the bias turns 1.2 deg between frames
+
+    def rotation_error_deg(bias_known: bool) -> float:
+        gt.gyro_bias = (gt.gyro_bias * 0 + b) if bias_known else None
+        ct = sequence_clip(seq, idx, 1, 1, True, "seq21")
+        if bias_known:
+            assert torch.allclose(ct.imu.bias_prior_mean[:3], torch.as_tensor(b))
+        else:
+            assert ct.imu.bias_prior_mean is None
+        R = gt.T[np.searchsorted(gt.t, seq.frame_times[idx]), :3, :3]
+        errs = [Rotation.from_matrix(R[k].T @ R[k + 1] @ ct.imu.deltas[k].dR.numpy().T).magnitude()
+                for k in range(len(idx) - 1)]
+        return float(np.degrees(max(errs)))
+
+    known, unknown = rotation_error_deg(True), rotation_error_deg(False)
+    assert known < 0.2 and unknown > 1.0, (known, unknown)
+
+
+def test_without_a_ground_truth_bias_the_gyro_bias_is_estimated_from_the_rotation(recordings):
+    from dvi_common.data.open import open_sequence
+    from dvi_slam.cli import build_parser
+    from frontend.evaluate_clips import IMU_BIAS_MODES, clip_bias_source, gyro_bias_from_rotation
+
+    seq = open_sequence(str(recordings / "seq21"), stereo=False, resolution=(64, 48))
+    b = np.array([-0.003, 0.021, 0.077])
+    seq.imu.gyro = seq.imu.gyro + b
+    seq.ground_truth.gyro_bias = seq.ground_truth.accel_bias = None  # a replay: its biases are unknown
+    assert np.abs(gyro_bias_from_rotation(seq, window=0.5) - b).max() < 0.01
+    t = float(seq.frame_times[5])
+    assert clip_bias_source(seq, "auto")(t) is None and clip_bias_source(seq, "zero")(t) is None
+    est = clip_bias_source(seq, "estimate")(t)
+    assert est.shape == (6,) and np.abs(est[:3] - b).max() < 0.01 and not est[3:].any()
+    with pytest.raises(ValueError, match="imu bias mode"):
+        clip_bias_source(seq, "guess")
+    action = next(a for a in build_parser()._subparsers._group_actions[0].choices["eval-clips"]._actions
+                  if a.dest == "imu_bias")
+    assert tuple(action.choices) == IMU_BIAS_MODES
+
+
+@pytest.mark.skipif(not EUROC_EXCERPT.is_dir(), reason="needs ../shared/data/euroc_V1_01_excerpt")
+def test_the_gyro_bias_estimate_matches_euroc_ground_truth_on_the_real_excerpt():
+    from dvi_common.data.open import open_sequence
+    from frontend.evaluate_clips import gyro_bias_from_rotation
+
+    seq = open_sequence(str(EUROC_EXCERPT), stereo=False)
+    assert np.abs(gyro_bias_from_rotation(seq) - seq.ground_truth.gyro_bias.mean(0)).max() < 1e-3

@@ -86,22 +86,26 @@ def make_clip_tensors(images: np.ndarray, T_wc: np.ndarray, K: np.ndarray, depth
 
 
 def add_imu_terms(ct: ClipTensors, times: np.ndarray, T_wc0: np.ndarray, T_bc: np.ndarray, imu,
-                  noise, velocities_w: np.ndarray | None, gravity_w: np.ndarray) -> ClipTensors:
+                  noise, velocities_w: np.ndarray | None, gravity_w: np.ndarray,
+                  bias0: np.ndarray | None = None) -> ClipTensors:
     """Attach preintegrated IMU between consecutive frames, expressed in the clip frame (= first camera).
 
     ``velocities_w`` (N,3) world-frame GT velocities (stage 3 uses the first one to initialise, as
-    "ground-truth first pose and motion"); ``gravity_w`` (3,) gravity in the dataset world frame.
+    "ground-truth first pose and motion"); ``gravity_w`` (3,) gravity in the dataset world frame;
+    ``bias0`` (6,) ``[gyro, accel]`` a known bias at the clip start (a dataset's ground truth): the
+    preintegration, the biases' start and their prior's mean, instead of zero (a calibrated IMU).
     """
+    b0 = np.zeros(6) if bias0 is None else np.asarray(bias0, dtype=np.float64)
     from ..dba import ImuTerms
     from ..imu_torch import preintegrate
 
     R_c0w = T_wc0[:3, :3].T  # clip frame from world
-    deltas = [preintegrate(imu.t, imu.gyro, imu.accel, float(times[k]), float(times[k + 1]), np.zeros(6),
+    deltas = [preintegrate(imu.t, imu.gyro, imu.accel, float(times[k]), float(times[k + 1]), b0,
                            noise.gyro_noise_density, noise.accel_noise_density, noise.gyro_random_walk,
                            noise.accel_random_walk) for k in range(len(times) - 1)]
     f64 = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
     ct.imu = ImuTerms(deltas, f64(T_bc), f64(R_c0w @ gravity_w), torch.ones(len(deltas)),
-                      f64([BIAS_PRIOR_GYRO] * 3 + [BIAS_PRIOR_ACCEL] * 3))
+                      f64([BIAS_PRIOR_GYRO] * 3 + [BIAS_PRIOR_ACCEL] * 3), None if bias0 is None else f64(b0))
     if velocities_w is not None:
         v = f64(velocities_w @ R_c0w.T)
         ct.vel_gt = v
