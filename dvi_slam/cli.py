@@ -149,6 +149,10 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     bad_size = stride_error(args.resolution, ENCODER_STRIDE) if args.resolution is not None else None
     if bad_size:
         raise DataError(f"eval-clips: {bad_size}")
+    if args.variety != "standard" and args.dataset != "synthetic":
+        raise DataError("eval-clips: --variety shapes synthetic clips; a dataset folder has its own worlds")
+    if args.imu_bias != "auto" and (args.imu == "off" or args.dataset == "synthetic"):
+        raise DataError("eval-clips: --imu-bias is for dataset clips with --imu (synthetic clips preintegrate from zero bias, as in training)")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu,
                   variety=args.variety, imu_bias=args.imu_bias)
     if args.fm_gate_px is not None:

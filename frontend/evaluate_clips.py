@@ -138,6 +138,8 @@ def gyro_bias_from_rotation(seq, window: float = BIAS_WINDOW_S, passes: int = BI
 
     from .imu_torch import preintegrate
 
+    if not window > 0:
+        raise ValueError(f"gyro bias estimate: the window must be positive, got {window}")
     gt, imu, noise = seq.ground_truth, seq.imu, seq.imu_noise
     lo, hi = max(gt.t[0], imu.t[0]), min(gt.t[-1], imu.t[-1])
     starts = np.arange(lo, hi - window, window)

@@ -53,6 +53,9 @@ def test_a_pitched_low_flight_renders_inside_its_band_and_looks_down():
         SyntheticWorld(SynthConfig(seed=3, duration=1.0, flight_z=(0.8, 0.5)))
     with pytest.raises(ValueError, match="camera pitch"):
         SyntheticWorld(SynthConfig(seed=3, duration=1.0, camera_pitch=2.0))
+    with pytest.raises(ValueError, match="room_margin"):
+        SyntheticWorld(SynthConfig(seed=3, duration=1.0, room_margin=(2.0, -1.0)))
+    assert SyntheticWorld(SynthConfig(seed=3, duration=1.0, flight_z=FLIGHT_Z_M)).scene is not None
 
 
 def test_wide_clips_differ_from_standard_ones_and_repeat_by_seed():
@@ -61,7 +64,18 @@ def test_wide_clips_differ_from_standard_ones_and_repeat_by_seed():
     s = random_clip(7, n_frames=3, width=64, height=48)
     assert np.array_equal(a.images, b.images) and np.array_equal(a.T_wc, b.T_wc)
     assert not np.allclose(a.T_wc, s.T_wc)
-    assert SynthConfig().flight_z == FLIGHT_Z_M
+
+
+def test_standard_clips_are_the_ones_from_before_the_option():
+    """Seed 3's standard clip as the generator drew it before world varieties existed (values read off the
+    code of commit 9aa354d): the variety's draws must come after every standard one."""
+    c = random_clip(3, n_frames=3, width=64, height=48)
+    before = [[0.9979859821, -0.0021985566, -0.0633967339, 0.4712744749],
+              [0.0630730285, -0.0721979535, 0.9953940168, 0.2666743232],
+              [-0.0067655445, -0.9973878994, -0.0719138759, 1.2099093763]]
+    assert np.allclose(c.T_wc[2][:3], before, atol=1e-8)
+    assert np.allclose(c.times, [1.25, 1.4, 1.55])
+    assert abs(float(c.images.mean()) - 0.37875393) < 1e-3  # the same texture, noise and exposure draws
 
 
 def _first_loss(out) -> float:
@@ -80,13 +94,21 @@ def test_the_trainer_draws_wide_worlds_when_asked_and_a_resume_keeps_the_family(
         losses[name] = _first_loss(tmp_path / name)
     assert np.isfinite(list(losses.values())).all() and losses["standard"] != losses["wide"]
     assert Trainer(tmp_path / "wide", TrainConfig(**RUN), TINY).cfg.world_variety == "wide"
+    with pytest.raises(ValueError, match="world_variety shapes synthetic worlds"):
+        Trainer(tmp_path / "data", TrainConfig(**RUN, world_variety="wide", data=str(tmp_path)), TINY)
 
 
 def test_cli_varieties_match_the_generator_and_synth_checks_its_shape_options(tmp_path, capsys):
     assert tuple(cli.WORLD_VARIETY_NAMES) == WORLD_VARIETIES
     assert cli.main(["synth", str(tmp_path / "bad"), "--flight-z", "0.9", "0.4", "--duration", "1"]) == 2
     assert cli.main(["synth", str(tmp_path / "bad2"), "--camera-pitch", "85", "--duration", "1"]) == 2
-    assert "flight heights" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "flight heights" in err and "camera pitch" in err
+    assert cli.main(["eval-clips", str(tmp_path), "--variety", "wide"]) == 2
+    assert cli.main(["eval-clips", "synthetic", "--imu-bias", "estimate", "--imu", "learned"]) == 2
+    assert cli.main(["eval-clips", str(tmp_path), "--imu-bias", "zero"]) == 2
+    err = capsys.readouterr().err
+    assert "--variety shapes synthetic clips" in err and err.count("--imu-bias is for dataset clips") == 2
     assert cli.main(["synth", str(tmp_path / "low"), "--flight-z", "0.3", "0.5", "--camera-pitch", "25",
                      "--duration", "1", "--width", "96", "--height", "64", "--workers", "1", "--quiet"]) == 0
     from dvi_common.data.euroc import EurocSequence

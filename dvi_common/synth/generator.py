@@ -49,7 +49,8 @@ MAX_CAMERA_PITCH_RAD = 1.4  # a mount pitched further would look (nearly) straig
 WORLD_VARIETIES = ("standard", "wide")
 """Training-world families: ``standard`` (every committed checkpoint before session 25), ``wide`` adds low
 passes over the floor, a camera mount pitched down and rooms up to about four times larger (what a MAV's
-flight shows and our standard worlds do not; README, "Clips of the flight")."""
+flight shows and our standard worlds do not; README, "Clips of the flight"): half-extents up to 11 m against
+5 m, about 4-5x the floor area."""
 WIDE_FLIGHT_LOW_M = (0.3, 1.2)  # wide worlds: lowest flight height drawn from here
 WIDE_FLIGHT_SPAN_M = (0.3, 1.0)  # ... and the band of heights above it
 WIDE_PITCHED_PROB = 0.5  # wide worlds: share with the camera mount pitched down
@@ -78,6 +79,7 @@ class SynthConfig:
     exposure_jitter: float = 0.0  # std of a per-frame relative gain (auto-exposure flicker)
     replay: str | None = None  # a recorded flight (ASL folder with imu0 + ground truth) instead of a random one
     replay_camera: str | None = None  # cam0 sensor.yaml of the recording's rig, when the recording has none
+    # the shape of a random flight's world (a replay flies its recording in a room sized to it: unused there)
     flight_z: tuple[float, float] = FLIGHT_Z_M  # (low, high) heights of a synthetic flight, m
     camera_pitch: float = 0.0  # rad: cam0's mount pitched down about the body y axis (0: looking level)
     room_margin: tuple[float, float] = ROOM_MARGIN_M  # range of the room's extra half-extent, m
@@ -141,6 +143,9 @@ class SyntheticWorld:
             if config.duration is None:
                 raise ValueError("a synthetic flight needs a duration (None is for a replay only)")
             problem = flight_shape_problem(config.flight_z, config.camera_pitch)
+            lo, hi = config.room_margin
+            if not problem and not (0.0 < lo <= hi and np.isfinite(hi)):
+                problem = f"room_margin wants 0 < low <= high (m), got {config.room_margin}"
             if problem:
                 raise ValueError(problem)
             z = tuple(config.flight_z)

@@ -106,7 +106,8 @@ class Subscription(ABC):
         topic: the topic; kind: the expected MessageKind.
         received: payloads handed out; rejected: malformed / wrong-type messages dropped with an error.
         recovered: messages fetched again from their publisher; late_originals: originals of recovered
-        messages that turned up afterwards (dropped), so those messages were late, not lost.
+        messages that turned up afterwards (dropped; a repeated copy counts again), so those messages were
+        late, not lost.
         tracker: the SequenceTracker (``gaps``, ``duplicates`` are shortcuts to it).
     """
 

@@ -86,4 +86,6 @@ class DatasetClipSampler:
         step = pick_frame_step(probe_points(depth0, cam.K, T_wc[start]), cam.K, T_wc[start:stop], n, target_px,
                                self.width, self.height)
         idx = ok[start + np.arange(n) * step]
-        return sequence_clip(seq, idx, n_fixed, self.edge_radius, with_imu, path)
+        # training keeps the calibrated-IMU assumption of the synthetic clips (zero bias), as before
+        # eval-clips' ground-truth bias (IMU_BIAS_MODES), so runs on recorded data stay as they were
+        return sequence_clip(seq, idx, n_fixed, self.edge_radius, with_imu, path, bias_at=lambda t: None)

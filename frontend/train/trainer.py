@@ -264,6 +264,8 @@ class Trainer:
                              "in its state")
         if train_cfg.appearance_only and train_cfg.stage != 2:
             raise ValueError("appearance_only trains stage 2's U-Net: use it with --stage 2")
+        if train_cfg.world_variety != "standard" and train_cfg.data != "synthetic":
+            raise ValueError("world_variety shapes synthetic worlds; training on --data draws recorded clips")
         if train_cfg.trainable_from and not train_cfg.init_from:
             raise ValueError("--trainable-from replaces part of the --init-from network: give --init-from too")
         self.net_cfg = net_cfg
@@ -330,11 +332,13 @@ class Trainer:
             log.info("log.csv: dropped %d row(s) after the checkpoint step %d", dropped, step)
 
     def validation_settings(self) -> ClipEvalSettings:
-        """Clip evaluation as trained: size, graph, iterations, fixed poses and factors of this stage."""
+        """Clip evaluation as trained: size, graph, iterations, fixed poses and factors of this stage. The
+        worlds stay standard whatever ``world_variety`` trains on, so best.pt guards the old distribution."""
         c = self.cfg
         return ClipEvalSettings(clips=c.validate_clips, frames=c.frames, iters=c.iters, width=c.width,
                                 height=c.height, edge_radius=c.edge_radius, n_fixed=c.n_fixed,
-                                fm_mode=self.fm_mode(), imu_mode=self.imu_mode())
+                                fm_mode=self.fm_mode(), imu_mode=self.imu_mode(),
+                                imu_bias="zero")  # as the training clips: zero bias (dataset_source)
 
     def _validate(self) -> dict:
         """Validate the weights being trained (their average when kept) at this step; see :class:`Validator`."""
