@@ -160,3 +160,25 @@ def test_the_gyro_bias_estimate_matches_euroc_ground_truth_on_the_real_excerpt()
 
     seq = open_sequence(str(EUROC_EXCERPT), stereo=False)
     assert np.abs(gyro_bias_from_rotation(seq) - seq.ground_truth.gyro_bias.mean(0)).max() < 1e-3
+
+
+def test_the_solver_starts_visual_inertial_clips_at_the_known_bias(recordings, monkeypatch):
+    import frontend.dba as dba
+    from dvi_common.data.open import open_sequence
+    from frontend.clip_solver import run_clip
+    from frontend.evaluate_clips import sequence_clip
+
+    seq = open_sequence(str(recordings / "seq21"), stereo=False, resolution=(64, 48))
+    b = np.array([0.0, 0.02, 0.08, 0.05, -0.03, 0.02])
+    ct = sequence_clip(seq, np.arange(3, 12, 4), 1, 1, True, "seq21", bias_at=lambda t: b)
+    seen, real_step = [], dba.vi_dba_step
+
+    def spy(G, d, vel, bias, *rest, **kw):
+        seen.append(bias.detach().clone())
+        return real_step(G, d, vel, bias, *rest, **kw)
+
+    monkeypatch.setattr(dba, "vi_dba_step", spy)
+    torch.manual_seed(0)
+    run_clip(DVINet(TINY).eval(), ct.images, ct.intr, ct.G0, ct.disps0, ct.ii, ct.jj, 1, 1, imu=ct.imu,
+             imu_mode="fixed", vel0=ct.vel0)
+    assert seen and torch.allclose(seen[0], torch.as_tensor(b).expand(3, 6))
