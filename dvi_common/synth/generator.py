@@ -17,7 +17,7 @@ from ..geometry import make_T
 from .imu import simulate_imu
 from .render import pixel_rays, render
 from .replay import load_recording
-from .scene import Scene, random_scene
+from .scene import ROOM_MARGIN_M, Scene, random_scene
 from .textures import TextureBank, build_texture_bank
 from .trajectory import SmoothTrajectory
 
@@ -43,7 +43,6 @@ CLIP_EXPOSURE_JITTER_MAX = 0.08
 EXPOSURE_STREAM = 1_000  # spawn key of the per-frame gain stream (camera streams use 0, 1)
 FLOW_PAIR_MAX_FACTOR = 2.0  # no consecutive pair may move more than this times the target flow
 FLIGHT_Z_M = (0.9, 1.9)  # the standard flight's heights (m above the floor)
-ROOM_MARGIN_M = (1.2, 3.0)  # the standard room's extra half-extent beyond the flight zone and its clearance
 MIN_FLIGHT_Z_M = 0.1  # lowest flight height: the camera hangs 2 cm below the body and must stay above the floor
 MAX_CAMERA_PITCH_RAD = 1.4  # a mount pitched further would look (nearly) straight down or up
 WORLD_VARIETIES = ("standard", "wide")
@@ -85,13 +84,17 @@ class SynthConfig:
     room_margin: tuple[float, float] = ROOM_MARGIN_M  # range of the room's extra half-extent, m
 
 
-def flight_shape_problem(flight_z: tuple[float, float], camera_pitch: float) -> str | None:
-    """What is wrong with a random flight's heights (m) and camera pitch (rad), or None."""
+def flight_shape_problem(flight_z: tuple[float, float], camera_pitch: float,
+                         room_margin: tuple[float, float] = ROOM_MARGIN_M) -> str | None:
+    """What is wrong with a random flight's heights (m), camera pitch (rad) and room margin (m), or None."""
     low, high = (float(v) for v in flight_z)
     if not (MIN_FLIGHT_Z_M <= low <= high and np.isfinite(high)):
         return f"flight heights want {MIN_FLIGHT_Z_M} <= low <= high (m), got {low:g} {high:g}"
     if not abs(camera_pitch) < MAX_CAMERA_PITCH_RAD:
         return f"camera pitch must be within +-{np.degrees(MAX_CAMERA_PITCH_RAD):.0f} deg, got {np.degrees(camera_pitch):g}"
+    lo, hi = room_margin
+    if not (0.0 < lo <= hi and np.isfinite(hi)):
+        return f"room_margin wants 0 < low <= high (m), got {tuple(room_margin)}"
     return None
 
 
@@ -142,10 +145,7 @@ class SyntheticWorld:
         else:
             if config.duration is None:
                 raise ValueError("a synthetic flight needs a duration (None is for a replay only)")
-            problem = flight_shape_problem(config.flight_z, config.camera_pitch)
-            lo, hi = config.room_margin
-            if not problem and not (0.0 < lo <= hi and np.isfinite(hi)):
-                problem = f"room_margin wants 0 < low <= high (m), got {config.room_margin}"
+            problem = flight_shape_problem(config.flight_z, config.camera_pitch, config.room_margin)
             if problem:
                 raise ValueError(problem)
             z = tuple(config.flight_z)

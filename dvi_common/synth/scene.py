@@ -16,6 +16,7 @@ from .textures import TextureBank
 
 FACES_PER_BOX = 6
 OBJECT_CLEARANCE_M = 0.45  # free space between the flight zone and any object
+ROOM_MARGIN_M = (1.2, 3.0)  # the standard room's extra half-extent beyond the flight zone and its clearance
 
 
 @dataclass
@@ -58,7 +59,7 @@ def _footprint_radius(half: np.ndarray) -> float:
 
 def random_scene(rng: np.random.Generator, bank: TextureBank, flight_radius: float,
                  flight_z: tuple[float, float] = (0.9, 1.9), low_texture_prob: float = 0.12,
-                 room_margin: tuple[float, float] = (1.2, 3.0)) -> Scene:
+                 room_margin: tuple[float, float] = ROOM_MARGIN_M) -> Scene:
     """Sample a room whose free central zone fits a camera path of radius ``flight_radius``.
 
     Args:

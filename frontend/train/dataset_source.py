@@ -86,6 +86,6 @@ class DatasetClipSampler:
         step = pick_frame_step(probe_points(depth0, cam.K, T_wc[start]), cam.K, T_wc[start:stop], n, target_px,
                                self.width, self.height)
         idx = ok[start + np.arange(n) * step]
-        # training keeps the calibrated-IMU assumption of the synthetic clips (zero bias), as before
-        # eval-clips' ground-truth bias (IMU_BIAS_MODES), so runs on recorded data stay as they were
+        # zero bias, as the synthetic training clips (a calibrated IMU) and as before eval-clips learned to
+        # use the ground truth's (IMU_BIAS_MODES): runs on recorded data stay as they were
         return sequence_clip(seq, idx, n_fixed, self.edge_radius, with_imu, path, bias_at=lambda t: None)
