@@ -122,6 +122,9 @@ calibrated IMU); ``estimate`` the same, but without one the gyro bias is estimat
 rotation (:func:`gyro_bias_from_rotation`; accelerometer bias zero); ``zero`` always zero."""
 BIAS_WINDOW_S = 1.0  # gyro bias estimate: windows of this length
 BIAS_PASSES = 3  # ... and relinearisations of its least-squares solve
+# Noise densities handed to the preintegration when a sequence has none: the estimate only uses the
+# preintegrated rotation and its bias Jacobian, never the covariance, so any positive values do.
+BIAS_FIT_PLACEHOLDER_DENSITIES = (1e-3, 1e-2, 1e-5, 1e-4)  # gyro, accel noise; gyro, accel random walk
 
 
 def gyro_bias_from_rotation(seq, window: float = BIAS_WINDOW_S, passes: int = BIAS_PASSES) -> np.ndarray:
@@ -134,7 +137,6 @@ def gyro_bias_from_rotation(seq, window: float = BIAS_WINDOW_S, passes: int = BI
     from scipy.spatial.transform import Rotation
 
     from dvi_common.errors import DataError
-    from dvi_common.geometry import interpolate_poses
 
     from .imu_torch import preintegrate
 
@@ -148,7 +150,7 @@ def gyro_bias_from_rotation(seq, window: float = BIAS_WINDOW_S, passes: int = BI
     R_gt = interpolate_poses(np.concatenate([starts, starts + window]), gt.t, gt.T)[:, :3, :3]
     b = np.zeros(3)
     dens = (noise.gyro_noise_density, noise.accel_noise_density, noise.gyro_random_walk, noise.accel_random_walk) \
-        if noise is not None else (1e-3, 1e-2, 1e-5, 1e-4)  # the covariance is not used here
+        if noise is not None else BIAS_FIT_PLACEHOLDER_DENSITIES
     for _ in range(passes):
         rows, rhs = [], []
         for k, t0 in enumerate(starts):
