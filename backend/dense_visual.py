@@ -177,7 +177,8 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
                   targets: list[int], data: EdgeData, feats: dict[int, np.ndarray] | None = None,
                   fm_scale: float = 0.0, fixed: frozenset[int] | set[int] = frozenset(),
                   depth_damping: float = DEPTH_DAMPING, disp_obs: np.ndarray | None = None,
-                  disp_weight: np.ndarray | None = None, fm_gate_px: float = FM_BASIN_PX) -> ReducedSystem:
+                  disp_weight: np.ndarray | None = None, fm_gate_px: float = FM_BASIN_PX,
+                  feat_grads: dict | None = None) -> ReducedSystem:
     """Linearise every edge (source -> j in ``targets``) and eliminate the source's inverse depth.
 
     Args:
@@ -188,6 +189,8 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         disp_obs, disp_weight: (h,w) measured inverse depth (RGB-D) and its information (0: not measured):
             prior rows ``disp_obs - d`` on the source's depth, which the Schur complement folds in.
         fm_gate_px: the feature-metric gate's basin (full-resolution px); 0 turns the gate off.
+        feat_grads: keyframe -> :func:`image_gradients` of its ``feats`` map, where the caller keeps them
+            (they are the same at every linearisation); computed here for the keyframes it leaves out.
     """
     h, w = disp.shape
     P = h * w
@@ -211,7 +214,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         Jis, Jjs, Jzs = [Ji], [Jj], [Jz]
         if use_fm:
             cf = grid_to_full(coords)
-            gx, gy = image_gradients(feats[j])
+            gx, gy = feat_grads[j] if feat_grads is not None and j in feat_grads else image_gradients(feats[j])
             grad = np.stack([bilinear(gx, cf), bilinear(gy, cf)], -1) * GRID_STRIDE  # (h,w,C,2)
             Hf, Wf = feats[j].shape[1:]
             inside = (cf[..., 0] >= 0) & (cf[..., 0] <= Wf - 1) & (cf[..., 1] >= 0) & (cf[..., 1] <= Hf - 1)
@@ -232,12 +235,13 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         for k, Jk in ((source, Jis), (j, Jjs)):
             if k in col:
                 blocks.append((col[k], np.concatenate(Jk, -2).reshape(P, -1, 6)))
-        for ca, Ja in blocks:
+        for ca, Ja in blocks:  # sums over points and residual rows as matrix products (BLAS, not einsum loops)
             WJa = Wt[..., None] * Ja
-            v[ca:ca + 6] += np.einsum("pki,pk->i", WJa, r)
-            E[ca:ca + 6] += np.einsum("pki,pk->ip", WJa, Jz_e)
+            flat = WJa.reshape(-1, 6)
+            v[ca:ca + 6] += flat.T @ r.reshape(-1)
+            E[ca:ca + 6] += (WJa * Jz_e[..., None]).sum(1).T
             for cb, Jb in blocks:
-                H[ca:ca + 6, cb:cb + 6] += np.einsum("pki,pkj->ij", WJa, Jb)
+                H[ca:ca + 6, cb:cb + 6] += flat.T @ Jb.reshape(-1, 6)
     if disp_obs is not None:
         r_d = (disp_obs - disp).reshape(P)
         w_d = np.asarray(disp_weight, float).reshape(P)

@@ -40,6 +40,11 @@ EDGE_CHUNK = 64
 """Edges per update-operator pass. Each edge's all-pairs correlation volume is (h*w)^2 floats, 3.7 MB at
 320x192, so the global phase's graph in one pass held gigabytes (12.8 GB peak over the 1488 edges of the
 replayed MH_03 flight's first 60 s); the sliding window's graph fits in one chunk."""
+CORR_CACHE_BYTES = 512 * 2**20
+"""Correlation pyramids kept per edge graph (the window's, the global phase's): an edge's features never
+change, so its pyramid is built once, not once per iteration (the build was a quarter of a learned run's
+time). At 320x192 an edge's pyramid is 4.8 MB, so the window's graph (tens of edges) fits; past the budget
+(a long flight's global graph) the remaining edges' pyramids are rebuilt each iteration as before."""
 MAX_KEYFRAME_GAP_S = 0.5  # a keyframe at least this often: IMU preintegration weakens over long gaps
 GLOBAL_PART_BYTES = DEFAULT_MAX_MESSAGE_BYTES // 4
 """Edge arrays per message of a global iteration (about 15 KB an edge at 320x192): a long flight's graph
@@ -81,11 +86,12 @@ class _Keyframe:
 
 @dataclass
 class _EdgeState:
-    """What an edge carries between iterations: the GRU state (hidden,h,w) and its last targets (h,w,2),
-    None before its first iteration."""
+    """What an edge carries between iterations: the GRU state (hidden,h,w), its last targets (h,w,2), None
+    before its first iteration, and its correlation pyramid once built (while the graph's budget allows)."""
 
     net: torch.Tensor
     target: torch.Tensor | None = None
+    corr: CorrPyramid | None = None
 
 
 class DviFrontend:
@@ -251,10 +257,7 @@ class DviFrontend:
     def _update_chunk(self, edges, stereo, coords1, coords0, hidden, by_frame):
         """One update-operator pass over ``edges`` (at most :data:`EDGE_CHUNK`), their GRU states and targets
         stored in ``hidden``; returns (targets (E,h,w,2), w_r (E,2,h,w), w_f (E,1,h,w), w_u (E,))."""
-        cfg = self.model.cfg
-        f1 = torch.stack([by_frame[a].fmap for a, _ in edges])
-        f2 = torch.stack([by_frame[b].right_fmap if s else by_frame[b].fmap for (_, b), s in zip(edges, stereo)])
-        corr = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)(coords1)
+        corr = CorrPyramid.join(self._edge_pyramids(edges, stereo, hidden, by_frame))(coords1)
         # the residual input: each edge's previous targets against the correspondences induced by the
         # backend's new estimate (zero for an edge's first iteration)
         prev = torch.stack([hidden[e].target if hidden[e].target is not None else coords1[k]
@@ -264,8 +267,28 @@ class DviFrontend:
         net, delta, w_r, w_f, w_u = self.model.update(net, inp, corr, motion_input(coords0, coords1, prev))
         target = coords1 + delta.permute(0, 2, 3, 1)
         for k, e in enumerate(edges):
-            hidden[e] = _EdgeState(net[k], target[k])
+            hidden[e] = _EdgeState(net[k], target[k], hidden[e].corr)
         return target, w_r, w_f, w_u
+
+    def _edge_pyramids(self, edges, stereo, hidden, by_frame) -> list[CorrPyramid]:
+        """Each edge's correlation pyramid: the one its state keeps, else built (all missing ones in one
+        batch) and kept while the graph's pyramids stay under :data:`CORR_CACHE_BYTES`."""
+        cfg = self.model.cfg
+        have = {e: hidden[e].corr for e in edges if hidden[e].corr is not None}
+        missing = [k for k, e in enumerate(edges) if e not in have]
+        if missing:
+            f1 = torch.stack([by_frame[edges[k][0]].fmap for k in missing])
+            f2 = torch.stack([by_frame[edges[k][1]].right_fmap if stereo[k] else by_frame[edges[k][1]].fmap
+                              for k in missing])
+            built = CorrPyramid(f1, f2, cfg.corr_levels, cfg.corr_radius)
+            held = sum(st.corr.nbytes for st in hidden.values() if st.corr is not None)
+            room = max(0, CORR_CACHE_BYTES - held) // max(1, built.nbytes // len(missing))
+            for n, k in enumerate(missing):
+                one = built.edge(n)
+                have[edges[k]] = one
+                if n < room:  # a kept view holds the whole batch: copy it out unless all of it is kept
+                    hidden[edges[k]].corr = one if room >= len(missing) else one.copy()
+        return [have[e] for e in edges]
 
     def _geometry(self, state: StatePayload) -> tuple[torch.Tensor, torch.Tensor]:
         """Camera-from-world poses (K,4,4) and inverse depths (K,h,w) of a state's keyframes."""

@@ -319,6 +319,38 @@ def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
         torch.testing.assert_close(fe1.hidden[e].net, fe3.hidden[e].net, atol=1e-5, rtol=0)
 
 
+def test_kept_correlation_pyramids_give_what_rebuilding_gives(sequence, monkeypatch):
+    """Each edge's correlation pyramid is built once and kept within the graph's budget; the packets are the
+    same whether every pyramid, some or none are kept (then rebuilt each iteration)."""
+    import frontend.dvi_frontend as dvi_frontend
+    from dvi_common.payloads import Header, StatePayload
+
+    seq_dir, _ = sequence
+    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
+    torch.manual_seed(0)
+    model = DVINet(TINY).eval()
+    T = np.stack([np.eye(4)] * 5)
+    T[:, 0, 3] = np.linspace(0.0, 0.3, 5)
+    state = StatePayload(Header("state", 0, 0.0), np.arange(5), np.arange(5) * 0.1, T, np.zeros((5, 3)),
+                         np.zeros((5, 3)), np.zeros((5, 3)), {i: np.full((6, 8), 0.5, np.float32) for i in range(5)})
+    edge_bytes = 4 * 48 * (48 + 12)  # float32: (h*w) maps of 8x6 and 4x3 at TINY's two levels
+    runs = {}
+    for budget in (2**30, 5 * edge_bytes, 0):
+        monkeypatch.setattr(dvi_frontend, "CORR_CACHE_BYTES", budget)
+        fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
+        for i in range(5):
+            fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+        runs[budget] = [fe.iterate(state, it) for it in range(3)], fe
+    kept = {b: [st.corr for st in fe.hidden.values() if st.corr is not None] for b, (_, fe) in runs.items()}
+    assert len(kept[2**30]) == len(runs[0][1].hidden) == 14 and len(kept[5 * edge_bytes]) == 5 and not kept[0]
+    assert all(p.nbytes == edge_bytes for p in kept[2**30])
+    for packets, _ in runs.values():
+        for a, b in zip(runs[0][0], packets):
+            assert np.array_equal(a.ii, b.ii) and np.array_equal(a.jj, b.jj)
+            for x, y in ((a.target, b.target), (a.weight, b.weight), (a.feature_weight, b.feature_weight)):
+                np.testing.assert_allclose(x, y, atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def stereo_sequence(tmp_path_factory):
     root = tmp_path_factory.mktemp("dvi_stereo")

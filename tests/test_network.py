@@ -459,3 +459,20 @@ def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights(tmp_path):
     assert not torch.equal(w.detach(), before)
     with pytest.raises(ValueError, match="solver_grad is for the visual stages"):
         Trainer(tmp_path / "s3", TrainConfig(stage=3, init_from=str(tmp_path / "x.pt"), solver_grad=True), TINY)
+
+
+def test_joined_single_edge_pyramids_read_as_one_pyramid():
+    """Kept per-edge pyramids (views, copies) joined read exactly what one pyramid over all edges reads."""
+    g = torch.Generator().manual_seed(3)
+    f1, f2 = torch.randn(4, 8, 6, 7, generator=g), torch.randn(4, 8, 6, 7, generator=g)
+    whole = CorrPyramid(f1, f2, levels=3, radius=2)
+    coords = torch.rand(4, 6, 7, 2, generator=g) * torch.tensor([9.0, 8.0]) - 1.0
+    pieces = [whole.edge(0).copy(), whole.edge(1), CorrPyramid(f1[2:], f2[2:], levels=3, radius=2)]
+    joined = CorrPyramid.join(pieces)
+    assert joined.E == 4 and joined.nbytes == whole.nbytes
+    assert torch.equal(joined(coords), whole(coords))
+    assert torch.equal(joined.edge(3)(coords[3:]), whole(coords)[3:])
+    with pytest.raises(ValueError):
+        CorrPyramid.join([whole, CorrPyramid(f1, f2, levels=2, radius=2)])
+    with pytest.raises(IndexError):
+        whole.edge(4)
