@@ -28,7 +28,7 @@ from dvi_common.errors import DataError
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, merge_edges
 
 from .dense_factor import DenseVisualFactor
-from .dense_visual import (DEPTH_DAMPING, FM_BASIN_PX, GRID_STRIDE, EdgeData, grid_intrinsics, image_gradients,
+from .dense_visual import (DEPTH_DAMPING, FM_BASIN_PX, GRID_STRIDE, EdgeData, grid_intrinsics, appearance_stack,
                            reduce_source)
 from .imu import MAX_EXTRAPOLATION_S, imu_factor, make_bias, make_state, preintegrate, preintegration_params, state_T_wb, weighted_params
 from .imu_buffer import ImuBuffer
@@ -131,19 +131,19 @@ class _Keyframe:
     imu_weight: float = 1.0  # w^u of the IMU factor from the previous keyframe to this one
     disp_obs: np.ndarray | None = None  # (h,w) inverse-depth prior (RGB-D measurement, or the mono scale gauge)
     disp_weight: np.ndarray | None = None  # (h,w) its information, 0 where nothing was measured
-    _appearance_grads: tuple[np.ndarray, np.ndarray] | None = None
+    _appearance_stack: np.ndarray | None = None
 
     def set_appearance(self, app: np.ndarray | None) -> None:
-        """The keyframe's (C,H,W) appearance features (None frees them), with their gradients dropped."""
+        """The keyframe's (C,H,W) appearance features (None frees them), their kept stack dropped."""
         self.appearance = None if app is None else np.asarray(app, np.float64)
-        self._appearance_grads = None
+        self._appearance_stack = None
 
-    def appearance_gradients(self) -> tuple[np.ndarray, np.ndarray]:
-        """x / y gradients of the appearance features, computed once: every linearisation of a
-        feature-metric edge into this keyframe samples them."""
-        if self._appearance_grads is None:
-            self._appearance_grads = image_gradients(self.appearance)
-        return self._appearance_grads
+    def appearance_stack(self) -> np.ndarray:
+        """(H,W,3C) features and their gradients (``dense_visual.appearance_stack``), computed once: every
+        linearisation of a feature-metric edge into this keyframe samples them."""
+        if self._appearance_stack is None:
+            self._appearance_stack = appearance_stack(self.appearance)
+        return self._appearance_stack
 
 
 class DenseVioBackend:
@@ -341,13 +341,13 @@ class DenseVioBackend:
         T_wb = {n: self.values.atPose3(X(n)).matrix() for n in self.active}
         T_cw = self._camera_poses(T_wb)
         feats = {(n, 0): kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
-        feat_grads = {(n, 0): kf.appearance_gradients() for n, kf in self.active.items()
-                      if kf.appearance is not None} if fw is not None and self.cfg.fm_scale > 0 else None
+        feat_stacks = {(n, 0): kf.appearance_stack() for n, kf in self.active.items()
+                       if kf.appearance is not None} if fw is not None and self.cfg.fm_scale > 0 else None
         cams = self._edge_cameras(packet, E)
         factors, remove, dense = {}, [], {}
         for n, es in edges.items():
             f = self._dense_factor(self.active[n], es, packet, fw, cams, T_wb, T_cw, feats, self.by_frame,
-                                   feat_grads)
+                                   feat_stacks)
             gf = f.factor()
             if gf is None:
                 remove.append(VIS_HANDLE + n)
@@ -400,7 +400,7 @@ class DenseVioBackend:
 
     def _dense_factor(self, kf: _Keyframe, es: list[int], packet: DenseFactorPacketPayload, fw, cams: np.ndarray,
                       T_wb: dict, T_cw: dict, feats: dict, by_frame: dict,
-                      feat_grads: dict | None = None) -> DenseVisualFactor:
+                      feat_stacks: dict | None = None) -> DenseVisualFactor:
         """The dense factor of source ``kf`` (its left image) over the edges ``es`` of ``packet``; nodes are
         (keyframe, camera) and the two cameras of a stereo keyframe share its body pose (``T_cw`` from
         :meth:`_camera_poses` of ``T_wb``)."""
@@ -411,7 +411,7 @@ class DenseVioBackend:
                         fw[es].astype(float) if use_fm else None)
         red = reduce_source(src, T_cw, kf.disp, self.intr, targets, data, feats if use_fm else None,
                             self.cfg.fm_scale if use_fm else 0.0, frozenset(), self.cfg.depth_damping,
-                            kf.disp_obs, kf.disp_weight, self.cfg.fm_gate_px, feat_grads if use_fm else None)
+                            kf.disp_obs, kf.disp_weight, self.cfg.fm_gate_px, feat_stacks if use_fm else None)
         return DenseVisualFactor(red, T_wb, self.T_bc, node_keyframe=lambda nd: nd[0],
                                  node_T_bc=lambda nd: self.T_bcs[nd[1]])
 

@@ -114,13 +114,17 @@ def grid_to_full(coords: np.ndarray) -> np.ndarray:
 
 def bilinear(feat: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Samples (...,C) of maps (C,H,W) at full-resolution pixel coordinates (...,2), clamped to the border."""
-    C, H, W = feat.shape
+    return bilinear_hwc(np.moveaxis(feat, 0, -1), xy)
+
+
+def bilinear_hwc(f: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """:func:`bilinear` of channels-last maps (H,W,C): each corner read is one contiguous C-vector."""
+    H, W, _ = f.shape
     x = np.clip(xy[..., 0], 0.0, W - 1)
     y = np.clip(xy[..., 1], 0.0, H - 1)
     x0 = np.clip(np.floor(x).astype(int), 0, W - 2)
     y0 = np.clip(np.floor(y).astype(int), 0, H - 2)
     ax, ay = (x - x0)[..., None], (y - y0)[..., None]
-    f = np.moveaxis(feat, 0, -1)  # (H,W,C)
     return ((1 - ay) * ((1 - ax) * f[y0, x0] + ax * f[y0, x0 + 1])
             + ay * ((1 - ax) * f[y0 + 1, x0] + ax * f[y0 + 1, x0 + 1]))
 
@@ -130,6 +134,13 @@ def image_gradients(feat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     gx = np.gradient(feat, axis=2)
     gy = np.gradient(feat, axis=1)
     return gx, gy
+
+
+def appearance_stack(feat: np.ndarray) -> np.ndarray:
+    """(H,W,3C) channels-last ``[F, dF/dx, dF/dy]`` of maps F (C,H,W): what a feature-metric edge samples at
+    each projection, in one bilinear read (a keyframe's is the same at every linearisation: keep it)."""
+    gx, gy = image_gradients(feat)
+    return np.ascontiguousarray(np.moveaxis(np.concatenate([feat, gx, gy]), 0, -1))
 
 
 @dataclass
@@ -178,7 +189,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
                   fm_scale: float = 0.0, fixed: frozenset[int] | set[int] = frozenset(),
                   depth_damping: float = DEPTH_DAMPING, disp_obs: np.ndarray | None = None,
                   disp_weight: np.ndarray | None = None, fm_gate_px: float = FM_BASIN_PX,
-                  feat_grads: dict | None = None) -> ReducedSystem:
+                  feat_stacks: dict | None = None) -> ReducedSystem:
     """Linearise every edge (source -> j in ``targets``) and eliminate the source's inverse depth.
 
     Args:
@@ -189,7 +200,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         disp_obs, disp_weight: (h,w) measured inverse depth (RGB-D) and its information (0: not measured):
             prior rows ``disp_obs - d`` on the source's depth, which the Schur complement folds in.
         fm_gate_px: the feature-metric gate's basin (full-resolution px); 0 turns the gate off.
-        feat_grads: keyframe -> :func:`image_gradients` of its ``feats`` map, where the caller keeps them
+        feat_stacks: keyframe -> :func:`appearance_stack` of its ``feats`` map, where the caller keeps them
             (they are the same at every linearisation); computed here for the keyframes it leaves out.
     """
     h, w = disp.shape
@@ -214,12 +225,12 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         Jis, Jjs, Jzs = [Ji], [Jj], [Jz]
         if use_fm:
             cf = grid_to_full(coords)
-            gx, gy = feat_grads[j] if feat_grads is not None and j in feat_grads else image_gradients(feats[j])
-            grad = np.stack([bilinear(gx, cf), bilinear(gy, cf)], -1) * GRID_STRIDE  # (h,w,C,2)
-            Hf, Wf = feats[j].shape[1:]
+            stack = feat_stacks[j] if feat_stacks is not None and j in feat_stacks else appearance_stack(feats[j])
+            nC, Hf, Wf = feats[j].shape
+            sampled = bilinear_hwc(stack, cf)  # (h,w,3C): F_j, dF_j/dx, dF_j/dy at the projections
+            grad = np.stack([sampled[..., nC:2 * nC], sampled[..., 2 * nC:]], -1) * GRID_STRIDE  # (h,w,C,2)
             inside = (cf[..., 0] >= 0) & (cf[..., 0] <= Wf - 1) & (cf[..., 1] >= 0) & (cf[..., 1] <= Hf - 1)
-            nC = feats[j].shape[0]
-            rs.append(f_src - bilinear(feats[j], cf))
+            rs.append(f_src - sampled[..., :nC])
             w_fm = fm_scale * data.fweights[e] * valid * inside
             if fm_gate_px > 0:
                 w_fm = w_fm * fm_gate(data.targets[e], coords, valid, fm_gate_px)

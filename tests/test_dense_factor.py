@@ -319,9 +319,9 @@ def test_rgbd_depth_prior_matches_torch_mirror():
         assert np.median(np.abs(d - obs[s])[measured]) < np.median(np.abs(disps[s] - obs[s])[measured])
 
 
-def test_kept_feature_gradients_give_the_same_reduced_system():
-    """Gradients the caller keeps per keyframe (the backend's, computed once) reduce as computed ones."""
-    from backend.dense_visual import image_gradients
+def test_kept_feature_stacks_give_the_same_reduced_system():
+    """Feature stacks the caller keeps per keyframe (the backend's, computed once) reduce as computed ones."""
+    from backend.dense_visual import appearance_stack
 
     G, disps, intr, ii, jj, tgt, wr, wf, feats = _problem(seed=5)
     T_cw = {k: G[k] for k in range(len(G))}
@@ -330,10 +330,10 @@ def test_kept_feature_gradients_give_the_same_reduced_system():
     data = EdgeData(tgt[e], wr[e], wf[e])
     args = (1, T_cw, disps[1], intr, list(jj[e]), data, fe, UNDAMPED.fm_scale, frozenset({0}), UNDAMPED.eta)
     plain = reduce_source(*args)
-    kept = reduce_source(*args, feat_grads={k: image_gradients(f) for k, f in fe.items() if k != jj[e][0]})
+    kept = reduce_source(*args, feat_stacks={k: appearance_stack(f) for k, f in fe.items() if k != jj[e][0]})
     assert UNDAMPED.fm_scale > 0 and len(e) > 1
     for a, b in ((plain.S, kept.S), (plain.y, kept.y), (plain.E, kept.E), (plain.C, kept.C)):
         np.testing.assert_array_equal(a, b)
-    wrong = reduce_source(*args, feat_grads={k: (2 * image_gradients(f)[0], image_gradients(f)[1])
-                                             for k, f in fe.items()})
-    assert not np.allclose(wrong.S, plain.S)  # the kept gradients are the ones used
+    C = feats[0].shape[0]
+    doubled = {k: appearance_stack(f) * np.repeat([1.0, 2.0, 1.0], C) for k, f in fe.items()}
+    assert not np.allclose(reduce_source(*args, feat_stacks=doubled).S, plain.S)  # the kept stacks are used

@@ -42,11 +42,15 @@ def window_lookup(vol: torch.Tensor | Sequence[torch.Tensor], centre: torch.Tens
     x = torch.nan_to_num(centre[:, 0], nan=-far).clamp(-far, W - 1 + far)
     y = torch.nan_to_num(centre[:, 1], nan=-far).clamp(-far, H - 1 + far)
     x0, y0 = torch.floor(x), torch.floor(y)
-    ax, ay = (x - x0)[:, None, None], (y - y0)[:, None, None]
+    ax, ay = (x - x0)[:, None], (y - y0)[:, None]
     offs = torch.arange(-radius, radius + 2, device=centre.device)
     xs = x0.long()[:, None] + offs  # (B,n)
     ys = y0.long()[:, None] + offs
-    inside = (((ys >= 0) & (ys < H))[:, :, None] & ((xs >= 0) & (xs < W))[:, None, :]).to(pieces[0].dtype)
+    # zero padding, folded into the per-axis bilinear weights: the mask is separable (row in x column in)
+    dtype = pieces[0].dtype
+    in_y, in_x = ((ys >= 0) & (ys < H)).to(dtype), ((xs >= 0) & (xs < W)).to(dtype)  # (B,n)
+    wy0, wy1 = ((1 - ay) * in_y[:, :-1])[:, :, None], (ay * in_y[:, 1:])[:, :, None]  # (B,n-1,1)
+    wx0, wx1 = ((1 - ax) * in_x[:, :-1])[:, None], (ax * in_x[:, 1:])[:, None]  # (B,1,n-1)
     idx = (ys.clamp(0, H - 1)[:, :, None] * W + xs.clamp(0, W - 1)[:, None, :]).reshape(B, n * n)
     if sum(p.shape[0] for p in pieces) != B:
         raise ValueError(f"window lookup: {B} points for {sum(p.shape[0] for p in pieces)} maps")
@@ -54,9 +58,9 @@ def window_lookup(vol: torch.Tensor | Sequence[torch.Tensor], centre: torch.Tens
     for p in pieces:
         parts.append(p.reshape(p.shape[0], H * W).gather(1, idx[at:at + p.shape[0]]))
         at += p.shape[0]
-    patch = (parts[0] if len(parts) == 1 else torch.cat(parts)).reshape(B, n, n) * inside
-    rows = (1 - ay) * patch[:, :-1] + ay * patch[:, 1:]  # (B,n-1,n)
-    return ((1 - ax) * rows[:, :, :-1] + ax * rows[:, :, 1:]).reshape(B, (n - 1) ** 2)
+    patch = (parts[0] if len(parts) == 1 else torch.cat(parts)).reshape(B, n, n)
+    rows = wy0 * patch[:, :-1] + wy1 * patch[:, 1:]  # (B,n-1,n)
+    return (wx0 * rows[:, :, :-1] + wx1 * rows[:, :, 1:]).reshape(B, (n - 1) ** 2)
 
 
 def _rows(pieces: list[torch.Tensor], start: int, count: int) -> torch.Tensor:
