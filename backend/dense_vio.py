@@ -131,18 +131,21 @@ class _Keyframe:
     imu_weight: float = 1.0  # w^u of the IMU factor from the previous keyframe to this one
     disp_obs: np.ndarray | None = None  # (h,w) inverse-depth prior (RGB-D measurement, or the mono scale gauge)
     disp_weight: np.ndarray | None = None  # (h,w) its information, 0 where nothing was measured
-    _appearance_stack: np.ndarray | None = None
+    _appearance_stack: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def set_appearance(self, app: np.ndarray | None) -> None:
-        """The keyframe's (C,H,W) appearance features (None frees them), their kept stack dropped."""
+        """The keyframe's (C,H,W) appearance features (None frees them), their kept stack dropped. Assign
+        them only through here: a kept stack would go stale."""
         self.appearance = None if app is None else np.asarray(app, np.float64)
         self._appearance_stack = None
 
     def appearance_stack(self) -> np.ndarray:
         """(H,W,3C) features and their gradients (``dense_visual.appearance_stack``), computed once: every
-        linearisation of a feature-metric edge into this keyframe samples them."""
+        linearisation of a feature-metric edge into this keyframe samples them. ``appearance`` then
+        becomes a view of the stack's first C channels (one copy of the features, not two)."""
         if self._appearance_stack is None:
             self._appearance_stack = appearance_stack(self.appearance)
+            self.appearance = np.moveaxis(self._appearance_stack[..., :self.appearance.shape[0]], -1, 0)
         return self._appearance_stack
 
 

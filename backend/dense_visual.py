@@ -217,7 +217,9 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
     cost = 0.0
     src_full = grid_to_full(_grid(h, w))
     if use_fm:
-        f_src = bilinear(feats[source], src_full)  # (h,w,C)
+        nC = feats[source].shape[0]
+        f_src = (bilinear_hwc(feat_stacks[source][..., :nC], src_full) if feat_stacks is not None
+                 and source in feat_stacks else bilinear(feats[source], src_full))  # (h,w,C)
     for e, j in enumerate(targets):
         coords, valid, Ji, Jj, Jz = project(T_cw[source], T_cw[j], disp, intr, jacobian=True)
         rs = [data.targets[e] - coords]

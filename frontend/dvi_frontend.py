@@ -270,6 +270,12 @@ class DviFrontend:
             hidden[e] = _EdgeState(net[k], target[k], hidden[e].corr)
         return target, w_r, w_f, w_u
 
+    @staticmethod
+    def release_pyramids(hidden: dict) -> None:
+        """Drop the correlation pyramids the edges of ``hidden`` keep (rebuilt if an edge iterates again)."""
+        for st in hidden.values():
+            st.corr = None
+
     def _edge_pyramids(self, edges, stereo, hidden, by_frame) -> list[CorrPyramid]:
         """Each edge's correlation pyramid: the one its state keeps, else built (all missing ones in one
         batch) and kept while the graph's pyramids stay under :data:`CORR_CACHE_BYTES`."""
@@ -286,8 +292,8 @@ class DviFrontend:
             for n, k in enumerate(missing):
                 one = built.edge(n)
                 have[edges[k]] = one
-                if n < room:  # a kept view holds the whole batch: copy it out unless all of it is kept
-                    hidden[edges[k]].corr = one if room >= len(missing) else one.copy()
+                if n < room:  # a kept view would hold the whole batch alive after its other edges go
+                    hidden[edges[k]].corr = one if len(missing) == 1 else one.copy()
         return [have[e] for e in edges]
 
     def _geometry(self, state: StatePayload) -> tuple[torch.Tensor, torch.Tensor]:
@@ -403,6 +409,7 @@ class DviFrontendSession:
         start = self._control_packet(0.0)
         start.global_phase = True
         state = self._send(start)  # the backend answers with every keyframe
+        self.fe.release_pyramids(self.fe.hidden)  # the window is done: its budget goes to the global graph
         edges = self.fe.global_edges(state, on_source=self.heartbeat)
         log.info("global phase: %d keyframes, %d edges, %d iterations", len(state.frame_indices), len(edges),
                  self.fe.cfg.global_iterations)
@@ -414,6 +421,7 @@ class DviFrontendSession:
             for part in parts:
                 self._send(part)  # answered with an empty state: the backend solves at the last part
             state = self._send(last)
+        self.fe.release_pyramids(self.fe.global_hidden)
 
     def _initial_depth(self) -> np.ndarray:
         """A new keyframe starts at the median inverse depth of the newest keyframe (constant at the start)."""

@@ -344,6 +344,11 @@ def test_kept_correlation_pyramids_give_what_rebuilding_gives(sequence, monkeypa
     kept = {b: [st.corr for st in fe.hidden.values() if st.corr is not None] for b, (_, fe) in runs.items()}
     assert len(kept[2**30]) == len(runs[0][1].hidden) == 14 and len(kept[5 * edge_bytes]) == 5 and not kept[0]
     assert all(p.nbytes == edge_bytes for p in kept[2**30])
+    fe = runs[2**30][1]
+    fe.release_pyramids(fe.hidden)  # as the global phase does with the window's
+    assert all(st.corr is None for st in fe.hidden.values())
+    runs[2**30][0].append(fe.iterate(state, 3))
+    runs[0][0].append(runs[0][1].iterate(state, 3))
     for packets, _ in runs.values():
         for a, b in zip(runs[0][0], packets):
             assert np.array_equal(a.ii, b.ii) and np.array_equal(a.jj, b.jj)

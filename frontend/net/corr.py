@@ -36,6 +36,8 @@ def window_lookup(vol: torch.Tensor | Sequence[torch.Tensor], centre: torch.Tens
     pieces = [vol] if isinstance(vol, torch.Tensor) else list(vol)
     H, W = pieces[0].shape[1:]
     B = centre.shape[0]
+    if (maps := sum(p.shape[0] for p in pieces)) != B:
+        raise ValueError(f"window lookup: {B} points for {maps} maps")
     n = 2 * radius + 2  # integer positions the window's bilinear samples touch, per axis
     # far outside, the whole window reads zeros: clamp there so floor() stays a small integer (NaN included)
     far = float(n + 1)
@@ -52,8 +54,6 @@ def window_lookup(vol: torch.Tensor | Sequence[torch.Tensor], centre: torch.Tens
     wy0, wy1 = ((1 - ay) * in_y[:, :-1])[:, :, None], (ay * in_y[:, 1:])[:, :, None]  # (B,n-1,1)
     wx0, wx1 = ((1 - ax) * in_x[:, :-1])[:, None], (ax * in_x[:, 1:])[:, None]  # (B,1,n-1)
     idx = (ys.clamp(0, H - 1)[:, :, None] * W + xs.clamp(0, W - 1)[:, None, :]).reshape(B, n * n)
-    if sum(p.shape[0] for p in pieces) != B:
-        raise ValueError(f"window lookup: {B} points for {sum(p.shape[0] for p in pieces)} maps")
     parts, at = [], 0
     for p in pieces:
         parts.append(p.reshape(p.shape[0], H * W).gather(1, idx[at:at + p.shape[0]]))
@@ -67,6 +67,8 @@ def _rows(pieces: list[torch.Tensor], start: int, count: int) -> torch.Tensor:
     """Rows ``start .. start+count`` of the maps split into ``pieces`` (a view: edges never straddle two)."""
     for p in pieces:
         if start < p.shape[0]:
+            if start + count > p.shape[0]:
+                raise IndexError("rows straddle two pieces of the pyramid's maps")
             return p[start:start + count]
         start -= p.shape[0]
     raise IndexError("rows beyond the pyramid's maps")
@@ -93,11 +95,14 @@ class CorrPyramid:
         self._set(E, h, w, radius, [[m] for m in maps])
 
     def _set(self, E: int, h: int, w: int, radius: int, levels: list[list[torch.Tensor]]) -> None:
+        """``levels[l]``: pieces (E_k*h*w, ceil(h/2^l), ceil(w/2^l)), sum E_k = E, the maps of source pixel
+        ``p`` of edge ``e`` at row ``e*h*w + p``."""
         self.E, self.h, self.w, self.radius = E, h, w, radius
         self.levels = levels
 
     @classmethod
-    def _of(cls, E, h, w, radius, levels) -> CorrPyramid:
+    def _of(cls, E: int, h: int, w: int, radius: int, levels: list[list[torch.Tensor]]) -> CorrPyramid:
+        """A pyramid over given levels (see :meth:`_set`), without building volumes."""
         out = object.__new__(cls)
         out._set(E, h, w, radius, levels)
         return out
