@@ -36,3 +36,15 @@ def truncate_rows(path: Path, step: int, fields: tuple[str, ...]) -> int:
     if path.is_file() and (len(kept) != len(rows) or header != fields):
         write_rows(path, kept, fields)
     return len(rows) - len(kept)
+
+
+def append_row(path: Path, row: dict, fields: tuple[str, ...]) -> None:
+    """Append one row to the CSV ``path`` (with the header when the file is new or empty), opening and
+    closing it each time: a log replaced under a running job (a checkout, a ``git stash``) gets the later
+    rows instead of an unlinked file taking them."""
+    new = not path.is_file() or path.stat().st_size == 0
+    with open(path, "a", newline="") as fh:
+        wr = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        if new:
+            wr.writeheader()
+        wr.writerow(row)

@@ -11,7 +11,6 @@ the ground-truth first velocity, IMU factor weighted by the learned w^u).
 from __future__ import annotations
 
 import copy
-import csv
 import json
 import logging
 import os
@@ -38,7 +37,7 @@ from .feature_loss import feature_gn_loss
 from .flow_pretrain import FlowPretrainSettings, flow_refine_loss
 from .losses import LossWeights, clip_loss
 from .state_noise import StateKicks
-from .step_log import truncate_rows
+from .step_log import append_row, truncate_rows
 from .validation import Validator
 from .weight_average import EMA_KEY, EMA_UPDATES_KEY, WeightAverage, checkpoint_weights
 
@@ -485,39 +484,34 @@ class Trainer:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "config.json").write_text(json.dumps({"net": asdict(self.net_cfg), "train": asdict(c),
                                                               "world_size": self.dist.world}, indent=2))
-        new = not log_path.is_file()
         t_start = time.time()
         if self._validation_due() and not any(int(r["step"]) == self.step for r in self.validator.rows()):
             self._validate()  # the run stopped between this step's checkpoint and its validation
-        with open(log_path if main else os.devnull, "a", newline="") as fh:
-            wr = csv.DictWriter(fh, fieldnames=self.LOG_FIELDS, extrasaction="ignore")
-            if new and main:
-                wr.writeheader()
-            bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress or not main)
-            while self.step < end:
-                t0 = time.time()
-                try:
-                    m = self.train_step()
-                except KeyboardInterrupt:
-                    self._save()
-                    log.info("interrupted: checkpoint written at step %d", self.step)
-                    raise
-                self.step += 1
-                wr.writerow({"step": self.step, "seconds": round(time.time() - t0, 3),
-                             **{k: round(v, 5) for k, v in m.items()}})
-                fh.flush()
-                bar.update(1)
-                bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m.get('trans_err', float('nan')):.3f}",
-                                epe=f"{m.get('target_epe', m.get('feature_landing_px', float('nan'))):.3f}")
-                due = self._validation_due()
-                if self.step % c.checkpoint_every == 0 or self.step == end or due:
-                    self._save()
-                if due:
-                    self._validate()
-                if self._time_is_up(t_start, max_seconds):
-                    self._save()
-                    break
-            bar.close()
+        bar = tqdm(total=end - self.step, desc=f"stage {c.stage}", disable=not progress or not main)
+        while self.step < end:
+            t0 = time.time()
+            try:
+                m = self.train_step()
+            except KeyboardInterrupt:
+                self._save()
+                log.info("interrupted: checkpoint written at step %d", self.step)
+                raise
+            self.step += 1
+            if main:
+                append_row(log_path, {"step": self.step, "seconds": round(time.time() - t0, 3),
+                                      **{k: round(v, 5) for k, v in m.items()}}, self.LOG_FIELDS)
+            bar.update(1)
+            bar.set_postfix(loss=f"{m['loss']:.3f}", terr=f"{m.get('trans_err', float('nan')):.3f}",
+                            epe=f"{m.get('target_epe', m.get('feature_landing_px', float('nan'))):.3f}")
+            due = self._validation_due()
+            if self.step % c.checkpoint_every == 0 or self.step == end or due:
+                self._save()
+            if due:
+                self._validate()
+            if self._time_is_up(t_start, max_seconds):
+                self._save()
+                break
+        bar.close()
         return self.step
 
 
