@@ -343,9 +343,10 @@ class DenseVioBackend:
             edges.setdefault(ni, []).append(e)
         T_wb = {n: self.values.atPose3(X(n)).matrix() for n in self.active}
         T_cw = self._camera_poses(T_wb)
-        feats = {(n, 0): kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
+        # stacks first: building one turns the keyframe's appearance into a view of it, which feats then holds
         feat_stacks = {(n, 0): kf.appearance_stack() for n, kf in self.active.items()
                        if kf.appearance is not None} if fw is not None and self.cfg.fm_scale > 0 else None
+        feats = {(n, 0): kf.appearance for n, kf in self.active.items() if kf.appearance is not None}
         cams = self._edge_cameras(packet, E)
         factors, remove, dense = {}, [], {}
         for n, es in edges.items():

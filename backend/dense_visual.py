@@ -216,10 +216,11 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
     wz = np.zeros(P)
     cost = 0.0
     src_full = grid_to_full(_grid(h, w))
+    stacks = feat_stacks or {}
     if use_fm:
         nC = feats[source].shape[0]
-        f_src = (bilinear_hwc(feat_stacks[source][..., :nC], src_full) if feat_stacks is not None
-                 and source in feat_stacks else bilinear(feats[source], src_full))  # (h,w,C)
+        f_src = (bilinear_hwc(stacks[source][..., :nC], src_full) if source in stacks
+                 else bilinear(feats[source], src_full))  # (h,w,C)
     for e, j in enumerate(targets):
         coords, valid, Ji, Jj, Jz = project(T_cw[source], T_cw[j], disp, intr, jacobian=True)
         rs = [data.targets[e] - coords]
@@ -227,7 +228,7 @@ def reduce_source(source: int, T_cw: dict[int, np.ndarray], disp: np.ndarray, in
         Jis, Jjs, Jzs = [Ji], [Jj], [Jz]
         if use_fm:
             cf = grid_to_full(coords)
-            stack = feat_stacks[j] if feat_stacks is not None and j in feat_stacks else appearance_stack(feats[j])
+            stack = stacks[j] if j in stacks else appearance_stack(feats[j])
             nC, Hf, Wf = feats[j].shape
             sampled = bilinear_hwc(stack, cf)  # (h,w,3C): F_j, dF_j/dx, dF_j/dy at the projections
             grad = np.stack([sampled[..., nC:2 * nC], sampled[..., 2 * nC:]], -1) * GRID_STRIDE  # (h,w,C,2)

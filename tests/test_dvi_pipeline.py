@@ -286,10 +286,9 @@ def test_global_iteration_in_parts_solves_as_one_packet(sequence, tmp_path, monk
     assert len(a.t) == len(b.t) > 2 and np.allclose(a.T, b.T, atol=1e-9)
 
 
-def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
-    """The update operator runs over the edges in chunks (memory); the packets and the GRU states carried
-    to the next iteration are those of one pass over every edge."""
-    import frontend.dvi_frontend as dvi_frontend
+def _five_keyframe_problem(sequence, axis: int, span: float):
+    """(64x48 sequence, untrained TINY network, backend state of 5 keyframes moving ``span`` m along
+    ``axis``, inverse depth 0.5) for frontend checks at a fixed state."""
     from dvi_common.payloads import Header, StatePayload
 
     seq_dir, _ = sequence
@@ -297,15 +296,30 @@ def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
     torch.manual_seed(0)
     model = DVINet(TINY).eval()
     T = np.stack([np.eye(4)] * 5)
-    T[:, 1, 3] = np.linspace(0.0, 0.4, 5)
+    T[:, axis, 3] = np.linspace(0.0, span, 5)
     state = StatePayload(Header("state", 0, 0.0), np.arange(5), np.arange(5) * 0.1, T, np.zeros((5, 3)),
                          np.zeros((5, 3)), np.zeros((5, 3)), {i: np.full((6, 8), 0.5, np.float32) for i in range(5)})
+    return seq, model, state
+
+
+def _frontend_with_five_keyframes(model, seq) -> DviFrontend:
+    """A frontend (radius 2) whose first five frames are all keyframes: 14 edges."""
+    fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
+    for i in range(5):
+        fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+    return fe
+
+
+def test_edges_in_chunks_give_what_one_pass_gives(sequence, monkeypatch):
+    """The update operator runs over the edges in chunks (memory); the packets and the GRU states carried
+    to the next iteration are those of one pass over every edge."""
+    import frontend.dvi_frontend as dvi_frontend
+
+    seq, model, state = _five_keyframe_problem(sequence, axis=1, span=0.4)
     runs = {}
     for chunk in (1000, 3):
         monkeypatch.setattr(dvi_frontend, "EDGE_CHUNK", chunk)
-        fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
-        for i in range(5):
-            fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+        fe = _frontend_with_five_keyframes(model, seq)
         runs[chunk] = [fe.iterate(state, it) for it in range(2)], fe
     (one, fe1), (chunked, fe3) = runs[1000], runs[3]
     assert len(one[0].ii) == 14 > 3  # 14 edges: five chunks of at most 3
@@ -323,23 +337,13 @@ def test_kept_correlation_pyramids_give_what_rebuilding_gives(sequence, monkeypa
     """Each edge's correlation pyramid is built once and kept within the graph's budget; the packets are the
     same whether every pyramid, some or none are kept (then rebuilt each iteration)."""
     import frontend.dvi_frontend as dvi_frontend
-    from dvi_common.payloads import Header, StatePayload
 
-    seq_dir, _ = sequence
-    seq = open_sequence(seq_dir, stereo=False, resolution=(64, 48))
-    torch.manual_seed(0)
-    model = DVINet(TINY).eval()
-    T = np.stack([np.eye(4)] * 5)
-    T[:, 0, 3] = np.linspace(0.0, 0.3, 5)
-    state = StatePayload(Header("state", 0, 0.0), np.arange(5), np.arange(5) * 0.1, T, np.zeros((5, 3)),
-                         np.zeros((5, 3)), np.zeros((5, 3)), {i: np.full((6, 8), 0.5, np.float32) for i in range(5)})
+    seq, model, state = _five_keyframe_problem(sequence, axis=0, span=0.3)
     edge_bytes = 4 * 48 * (48 + 12)  # float32: (h*w) maps of 8x6 and 4x3 at TINY's two levels
     runs = {}
     for budget in (2**30, 5 * edge_bytes, 0):
         monkeypatch.setattr(dvi_frontend, "CORR_CACHE_BYTES", budget)
-        fe = DviFrontend(model, seq.camera, DviFrontendConfig(keyframe_flow=0.0, radius=2))
-        for i in range(5):
-            fe.add_frame(i, float(seq.frame_times[i]), seq.frame(i).images[seq.camera.name])
+        fe = _frontend_with_five_keyframes(model, seq)
         runs[budget] = [fe.iterate(state, it) for it in range(3)], fe
     kept = {b: [st.corr for st in fe.hidden.values() if st.corr is not None] for b, (_, fe) in runs.items()}
     assert len(kept[2**30]) == len(runs[0][1].hidden) == 14 and len(kept[5 * edge_bytes]) == 5 and not kept[0]
