@@ -1,4 +1,4 @@
-"""``dvi-slam`` command line: synth, info, eval, run, demo, train, eval-clips, confidence.
+"""``dvi-slam`` command line: synth, info, eval, run, demo, train, eval-clips, eval-rotation, confidence.
 
 Each subcommand module is imported only when it runs, so ``dvi-slam info`` never loads torch.
 Exit codes: 0 success, 2 bad input (a DataError: file and line are printed), 1 anything else.
@@ -186,6 +186,63 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         print("\n".join(f"{k:>22}: {v}" for k, v in res.items() if k != "per_clip"))
         for k, row in enumerate(res["per_clip"]):
             print(f"{'clip ' + str(k):>22}: " + ", ".join(f"{a} {b:.3f}" for a, b in row.items()))
+    return 0
+
+
+def cmd_eval_rotation(args: argparse.Namespace) -> int:
+    import torch
+
+    from frontend.evaluate_clips import ClipEvalSettings, evaluate_clips, settings_for_checkpoint
+    from frontend.net.model import ENCODER_STRIDE, DVINet
+    from frontend.rotation_clips import ROTATION_FLOW_GRID_PX, VIRTUAL_HFOV_DEG, rotation_clips
+    from frontend.train.data import HELD_OUT_SEED_START
+    from frontend.train.trainer import load_model
+
+    from .resolution import stride_error
+
+    if args.clips < 1:
+        raise DataError("eval-rotation: --clips must be at least 1")
+    bad_size = stride_error(args.resolution, ENCODER_STRIDE) if args.resolution is not None else None
+    if bad_size:
+        raise DataError(f"eval-rotation: {bad_size}")
+    if args.single_frame and args.source == "synthetic":
+        raise DataError("eval-rotation: --single-frame is for recordings (rendered views each get their own noise)")
+    flow_range = tuple(args.flow_range or ROTATION_FLOW_GRID_PX)
+    hfov = VIRTUAL_HFOV_DEG if args.hfov_deg is None else args.hfov_deg
+    if not 0 < hfov < 180:
+        raise DataError(f"eval-rotation: --hfov-deg must be inside (0, 180), got {hfov:g}")
+    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm)
+    if args.weights:
+        model, ck = load_model(args.weights, averaged=not args.raw_weights)
+        s = settings_for_checkpoint(ck, **values)
+    else:
+        torch.manual_seed(0)
+        model = DVINet().eval()
+        s = ClipEvalSettings(**values)
+    if args.resolution is not None:
+        s.width, s.height = args.resolution
+    try:
+        clips, motions = rotation_clips(args.source, args.clips, s.width, s.height, seed=args.seed,
+                                        flow_range=flow_range, frame_step=args.frame_step,
+                                        single_frame=args.single_frame, hfov_deg=hfov,
+                                        n_fixed=s.n_fixed, edge_radius=s.edge_radius)
+    except ValueError as exc:
+        raise DataError(f"eval-rotation: {exc}") from exc
+    res = evaluate_clips(model, [c.tensors for c in clips], s, device=args.device)
+    for row, c, m in zip(res["per_clip"], clips, motions):
+        row.update(step_deg=c.step_deg, mean_flow_px=c.mean_flow_px)
+        if m is not None:
+            row.update(source_motion_m=m[0], source_motion_deg=m[1])
+    res.update(source=args.source, weights=args.weights or "untrained", step=ck.get("step") if args.weights else None,
+               resolution=f"{s.width}x{s.height}", virtual_hfov_deg=hfov, seed=args.seed,
+               flow_range_grid_px=list(flow_range), single_frame=args.single_frame,
+               frame_step=None if args.single_frame or args.source == "synthetic" else args.frame_step)
+    if args.source == "synthetic":
+        res["first_seed"] = HELD_OUT_SEED_START
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print("\n".join(f"{k:>22}: {v}" for k, v in res.items() if k != "per_clip"))
     return 0
 
 
@@ -504,6 +561,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic clips: the world family (wide adds low passes over the floor, a camera "
                         "pitched down and larger rooms; training option world_variety)")
     c.set_defaults(func=cmd_eval_clips)
+
+    o = sub.add_parser("eval-rotation", help="network + DBA mirror on pure-rotation clips of real (or rendered) "
+                                             "images: exact flow and poses without depth")
+    o.add_argument("source", help="EuRoC ASL folder whose camera stands still (e.g. the shipped V1_01 excerpt; "
+                                  "see --single-frame), or 'synthetic' for views rendered in held-out worlds")
+    o.add_argument("--weights", default=None, help="checkpoint (.pt); default: an untrained network")
+    o.add_argument("--clips", type=int, default=8)
+    o.add_argument("--iters", type=int, default=15)
+    o.add_argument("--seed", type=int, default=0, help="draws the rotations: the same seed pairs two sources' clips")
+    o.add_argument("--flow-range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                   help="mean flow between consecutive views, grid px (8 px at the clip size; default: "
+                        "frontend.rotation_clips.ROTATION_FLOW_GRID_PX, 1-3)")
+    o.add_argument("--hfov-deg", type=float, default=None,
+                   help="the virtual camera's horizontal field of view, narrower than the source's so the "
+                        "rotated views stay inside it (default: frontend.rotation_clips.VIRTUAL_HFOV_DEG, 52)")
+    o.add_argument("--frame-step", type=int, default=2, help="recording frames between the views' sources")
+    o.add_argument("--single-frame", action="store_true",
+                   help="every view from the clip's first frame (any recording; the views share its noise)")
+    o.add_argument("--fm", choices=["off", "fixed", "schedule", "learned"], default="off",
+                   help="feature-metric factor")
+    o.add_argument("--resolution", type=parse_resolution, default=None,
+                   help="WxH of the clips (a multiple of 8); default: the checkpoint's training size")
+    o.add_argument("--raw-weights", action="store_true")
+    o.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
+    o.add_argument("--json", action="store_true")
+    o.set_defaults(func=cmd_eval_rotation)
 
     x = sub.add_parser("export-onnx", help="export a checkpoint's encoders and update operator to ONNX")
     x.add_argument("--weights", required=True)

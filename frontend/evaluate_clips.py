@@ -194,15 +194,25 @@ def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> li
             for k in range(s.clips)]
 
 
+def free_pose_rotation_error_deg(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: int) -> float:
+    """Mean rotation error (deg) of the free frames: the angle of ``R R_gt^T`` for camera-from-world
+    poses G, G_gt (N,4,4)."""
+    R = G[n_fixed:, :3, :3].double() @ G_gt[n_fixed:, :3, :3].double().transpose(-1, -2)
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    A = R - R.transpose(-1, -2)  # 2 sin(angle) [axis]_x: atan2 stays accurate for small angles, unlike arccos
+    sin = torch.stack([A[:, 2, 1], A[:, 0, 2], A[:, 1, 0]], -1).norm(dim=-1) / 2
+    return float(torch.rad2deg(torch.atan2(sin, cos)).mean())
+
+
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
-    """Mean (and median) pose / flow errors before and after ``s.iters`` iterations, the pose error after each
+    """Mean (and median) pose / rotation / flow errors before and after ``s.iters`` iterations, the pose error after each
     iteration (``pose_err_per_iter``), and each clip's under ``per_clip``; flow EPE in full-res pixels (means
     are sensitive to a single diverging clip)."""
     from .device import resolve_device
 
     dev = resolve_device(device)
     model = model.to(dev)
-    pe0, pe1, fe0, fe1, curves = [], [], [], [], []
+    pe0, pe1, fe0, fe1, re0, re1, curves = [], [], [], [], [], [], []
     with torch.no_grad():
         for c in clips:
             c = c.to(dev)
@@ -213,6 +223,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
             pe0.append(float(free_pose_translation_error(c.G0, c.G_gt, s.fixed_poses)))
             curves.append([float(free_pose_translation_error(st.G, c.G_gt, s.fixed_poses)) for st in res.states])
             pe1.append(curves[-1][-1])
+            re0.append(free_pose_rotation_error_deg(c.G0, c.G_gt, s.fixed_poses))
+            re1.append(free_pose_rotation_error_deg(last.G, c.G_gt, s.fixed_poses))
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
@@ -222,10 +234,13 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
            "imu_mode": s.imu_mode,
            "pose_err_init": float(np.mean(pe0)), "pose_err_final": float(np.mean(pe1)),
            "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1)),
+           "rot_err_init_deg": float(np.mean(re0)), "rot_err_final_deg": float(np.mean(re1)),
+           "rot_err_final_median_deg": float(np.median(re1)),
            # the loop's convergence: mean / median over clips after each iteration
            "pose_err_per_iter": np.mean(curves, 0).round(5).tolist(),
            "pose_err_per_iter_median": np.median(curves, 0).round(5).tolist()}
-    per_clip = [{"pose_err_init": a, "pose_err_final": b} for a, b in zip(pe0, pe1)]
+    per_clip = [{"pose_err_init": a, "pose_err_final": b, "rot_err_init_deg": c, "rot_err_final_deg": d}
+                for a, b, c, d in zip(pe0, pe1, re0, re1)]
     if fe0:
         out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1)),
                     "flow_epe_init_median": float(np.median(fe0)), "flow_epe_final_median": float(np.median(fe1))})
