@@ -117,6 +117,17 @@ def cmd_train(args: argparse.Namespace) -> int:
                              device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr,
                              ema_decay=args.ema_decay)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
+    # SIGTERM, SIGHUP and SIGINT finish the step in progress, write the checkpoint and stop. SIGINT too: a
+    # job started in the background of a non-interactive shell ignores it otherwise. A second SIGINT stops
+    # at once (the trainer still writes the checkpoint of the last finished step).
+    def stop(signum, _frame):
+        if signum == signal.SIGINT and trainer.stop_requested:
+            raise KeyboardInterrupt
+        logging.getLogger(__name__).warning("signal %d: stopping after this step", signum)
+        trainer.request_stop()
+
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+        signal.signal(sig, stop)
     step = trainer.run(max_seconds=args.max_seconds, progress=not args.quiet)
     if trainer.dist.enabled:
         import torch.distributed as dist

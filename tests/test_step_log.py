@@ -38,3 +38,4 @@ def test_append_row_writes_into_a_log_replaced_under_the_run(tmp_path):
     empty.touch()
     append_row(empty, {"step": 1, "loss": 0.1}, ("step", "loss"))
     assert read_rows(empty)[0] == [{"step": "1", "loss": "0.1"}]
+

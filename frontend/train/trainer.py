@@ -232,6 +232,7 @@ class Trainer:
     def __init__(self, out: str | Path, train_cfg: TrainConfig, net_cfg: NetConfig):
         self.out = Path(out)
         self.cfg = train_cfg
+        self._stop_requested = False
         if train_cfg.threads:
             torch.set_num_threads(train_cfg.threads)
         ck_path = self.out / "last.pt"
@@ -463,11 +464,21 @@ class Trainer:
             self.forward = self.forward.module
             gc.collect()
 
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested
+
+    def request_stop(self) -> None:
+        """Stop after the step in progress, with a checkpoint (a signal handler calls this: see ``cmd_train``)."""
+        self._stop_requested = True
+
     def _time_is_up(self, t_start: float, max_seconds: float | None) -> bool:
-        """Whether to stop for ``max_seconds``; decided by rank 0 for every rank (they must stop together)."""
-        if max_seconds is None:
-            return False
-        flag = torch.tensor([1.0 if time.time() - t_start > max_seconds else 0.0])
+        """Whether to stop for ``max_seconds`` or a :meth:`request_stop`; decided by rank 0 for every rank
+        (they must stop together)."""
+        if max_seconds is None and not self.dist.enabled:
+            return self._stop_requested
+        late = max_seconds is not None and time.time() - t_start > max_seconds
+        flag = torch.tensor([1.0 if late or self._stop_requested else 0.0])
         if self.dist.enabled:
             torch.distributed.broadcast(flag.to(self.device), src=0)
         return bool(flag.item() > 0.5)
@@ -510,6 +521,8 @@ class Trainer:
                 self._validate()
             if self._time_is_up(t_start, max_seconds):
                 self._save()
+                if self._stop_requested:
+                    log.info("stop requested: checkpoint written at step %d", self.step)
                 break
         bar.close()
         return self.step
