@@ -46,6 +46,7 @@ FLIGHT_Z_M = (0.9, 1.9)  # the standard flight's heights (m above the floor)
 MIN_FLIGHT_Z_M = 0.1  # lowest flight height: the camera hangs 2 cm below the body and must stay above the floor
 MAX_CAMERA_PITCH_RAD = 1.4  # a mount pitched further would look (nearly) straight down or up
 WORLD_VARIETIES = ("standard", "wide")
+CLIP_BRIGHTNESS_LIMITS = (0.02, 0.95)  # a clip's target mean brightness (grey / 255) must lie inside these
 """Training-world families: ``standard`` (every committed checkpoint before session 25), ``wide`` adds low
 passes over the floor, a camera mount pitched down and rooms up to about four times larger (what a MAV's
 flight shows and our standard worlds do not; README, "Clips of the flight"): half-extents up to 11 m against
@@ -321,9 +322,21 @@ def draw_world_shape(rng: np.random.Generator, variety: str) -> dict:
                 room_margin=(ROOM_MARGIN_M[0], float(rng.uniform(ROOM_MARGIN_M[1], WIDE_ROOM_MARGIN_MAX_M))))
 
 
+def brightness_range_problem(value) -> str | None:
+    """What is wrong with a clip brightness range ``(low, high)`` (mean grey / 255), or None."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        return f"brightness_range wants [low, high] (mean grey level / 255), got {value!r}"
+    if not CLIP_BRIGHTNESS_LIMITS[0] <= lo <= hi <= CLIP_BRIGHTNESS_LIMITS[1]:
+        return f"brightness_range wants {CLIP_BRIGHTNESS_LIMITS[0]} <= low <= high <= {CLIP_BRIGHTNESS_LIMITS[1]}, got {value!r}"
+    return None
+
+
 def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 128,
                 motion: str | None = None, frame_step: int | None = None, noisy_imu: bool = True,
-                flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard") -> Clip:
+                flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard",
+                brightness_range: tuple[float, float] | None = None) -> Clip:
     """Render an ``n_frames`` clip from a fresh random world (scene, textures, motion all from ``seed``).
 
     Args:
@@ -334,6 +347,11 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
             ``MAX_CLIP_FRAME_STEP``) whose first-pair flow reaches it is used.
         variety: the world family (:func:`draw_world_shape`); its draws come after the standard ones, so a
             seed's standard clip is the same as before the option.
+        brightness_range: None keeps the renderer's exposure (our rooms render dark: mean grey about 0.25 of
+            full scale, where real cameras deliver 0.2-0.6); else a target mean brightness drawn
+            log-uniformly from it sets the clip's exposure (from its first frame; bright clips saturate, as
+            real ones do, and the sensor noise stays in grey levels). Drawn after everything else, so the
+            rest of the clip is as without it.
     """
     rng = np.random.default_rng([seed, 7919])
     motion = motion or str(rng.choice(["slow", "fast"]))
@@ -349,6 +367,14 @@ def random_clip(seed: int, n_frames: int = 7, width: int = 200, height: int = 12
     world = SyntheticWorld(cfg)
     t_start = START_TIME_NS * 1e-9 + start_frame / cfg.camera_rate_hz
     first_images, first_depth = world.render_frame(0, t_start)
+    if brightness_range is not None:
+        problem = brightness_range_problem(brightness_range)
+        if problem:
+            raise ValueError(problem)
+        target = float(np.exp(rng.uniform(*np.log(np.asarray(brightness_range, dtype=np.float64)))))
+        # the exposure is linear in the radiance, so one rescale from the first frame's mean reaches the target
+        world.exposure *= target / max(float(first_images[0].mean()) / 255.0, 1.0 / 255.0)
+        first_images, first_depth = world.render_frame(0, t_start)
     K, T_bc = world.cameras[0].K, world.cameras[0].T_bc
     step = frame_step
     if step is None:

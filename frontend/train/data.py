@@ -115,11 +115,14 @@ def add_imu_terms(ct: ClipTensors, times: np.ndarray, T_wc0: np.ndarray, T_bc: n
 
 def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
                    n_fixed: int = 2, with_imu: bool = False,
-                   flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard") -> ClipTensors:
+                   flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard",
+                   brightness_range: tuple[float, float] | None = None) -> ClipTensors:
     """A synthetic clip from world ``seed`` of the family ``variety`` (with IMU terms for visual-inertial
-    stages if asked), its frames spaced for a mean consecutive flow drawn from ``flow_range`` (grid px;
+    stages if asked), its frames spaced for a mean consecutive flow drawn from ``flow_range`` (grid px) and
+    its exposure set for a mean brightness drawn from ``brightness_range`` (None: as rendered;
     :func:`random_clip`)."""
-    c = random_clip(seed, n_frames=n_frames, width=width, height=height, flow_range=flow_range, variety=variety)
+    c = random_clip(seed, n_frames=n_frames, width=width, height=height, flow_range=flow_range, variety=variety,
+                    brightness_range=brightness_range)
     ct = make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
     if with_imu:
         from dvi_common.data.types import EUROC_IMU_NOISE

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX, WORLD_VARIETIES
+from dvi_common.synth.generator import CLIP_MEAN_FLOW_GRID_PX, WORLD_VARIETIES, brightness_range_problem
 
 from ..clip_solver import in_precision, resolve_net_dtype, run_clip, use_fast_layout
 from ..device import resolve_device
@@ -67,6 +67,7 @@ class TrainConfig:
     edge_radius: int = 2
     flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX  # clips' mean consecutive flow, grid px (drawn per clip)
     world_variety: str = "standard"  # synthetic training worlds: standard | wide (dvi_common.synth.generator.WORLD_VARIETIES)
+    brightness_range: tuple[float, float] | None = None  # synthetic clips' mean brightness (grey / 255), drawn per clip; None: as rendered (about 0.25)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
@@ -92,6 +93,11 @@ class TrainConfig:
         self.flow_range = _flow_range(self.flow_range)
         if self.world_variety not in WORLD_VARIETIES:
             raise ValueError(f"world_variety must be one of {WORLD_VARIETIES}, got {self.world_variety!r}")
+        if self.brightness_range is not None:
+            problem = brightness_range_problem(self.brightness_range)
+            if problem:
+                raise ValueError(problem)
+            self.brightness_range = tuple(float(v) for v in self.brightness_range)
 
 
 WARMUP_FRACTION = 0.01
@@ -242,12 +248,14 @@ class Trainer:
             saved = ck.get("train_config", {})
             # runs from before the flow_range option drew their clips from the default range
             saved = {**saved, "flow_range": tuple(saved.get("flow_range", CLIP_MEAN_FLOW_GRID_PX)),
-                     "world_variety": saved.get("world_variety", "standard")}  # so did those before world_variety
+                     "world_variety": saved.get("world_variety", "standard"),  # so did those before world_variety
+                     "brightness_range": (None if saved.get("brightness_range") is None  # ... and brightness_range
+                                          else tuple(saved["brightness_range"]))}
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
-                        "appearance_only", "flow_range", "world_variety"):  # what the run trains on: a resume keeps it
+                        "appearance_only", "flow_range", "world_variety", "brightness_range"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -266,6 +274,8 @@ class Trainer:
             raise ValueError("appearance_only trains stage 2's U-Net: use it with --stage 2")
         if train_cfg.world_variety != "standard" and train_cfg.data != "synthetic":
             raise ValueError("world_variety shapes synthetic worlds; training on --data draws recorded clips")
+        if train_cfg.brightness_range is not None and train_cfg.data != "synthetic":
+            raise ValueError("brightness_range sets synthetic clips' exposure; training on --data draws recorded clips")
         if train_cfg.trainable_from and not train_cfg.init_from:
             raise ValueError("--trainable-from replaces part of the --init-from network: give --init-from too")
         self.net_cfg = net_cfg
@@ -420,7 +430,8 @@ class Trainer:
             clip = self.sampler.clip(self.clip_seed(), self.n_fixed(), with_imu=vi)
         else:
             clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
-                                  with_imu=vi, flow_range=c.flow_range, variety=c.world_variety)
+                                  with_imu=vi, flow_range=c.flow_range, variety=c.world_variety,
+                                  brightness_range=c.brightness_range)
         clip = clip.to(self.device)
         self.model.train()
         t_forward = self._clock()
