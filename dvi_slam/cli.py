@@ -165,7 +165,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     if args.imu_bias != "auto" and (args.imu == "off" or args.dataset == "synthetic"):
         raise DataError("eval-clips: --imu-bias is for dataset clips with --imu (synthetic clips preintegrate from zero bias, as in training)")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu,
-                  variety=args.variety, imu_bias=args.imu_bias)
+                  variety=args.variety, imu_bias=args.imu_bias, brightness=args.brightness)
     if args.fm_gate_px is not None:
         values["fm_gate_px"] = args.fm_gate_px
     if args.weights:
@@ -189,6 +189,8 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     res["resolution"] = f"{s.width}x{s.height}"
     if args.imu != "off" and args.dataset != "synthetic":
         res["imu_bias"] = args.imu_bias
+    if args.dataset != "synthetic":
+        res["brightness"], res["brightness_band"] = args.brightness, list(s.brightness_band)
     if args.dataset == "synthetic":
         res["split"], res["first_seed"], res["variety"] = args.split, seed0, args.variety
     if args.json:
@@ -222,7 +224,7 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
     hfov = VIRTUAL_HFOV_DEG if args.hfov_deg is None else args.hfov_deg
     if not 0 < hfov < 180:
         raise DataError(f"eval-rotation: --hfov-deg must be inside (0, 180), got {hfov:g}")
-    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm)
+    values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, brightness=args.brightness)
     if args.weights:
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
         s = settings_for_checkpoint(ck, **values)
@@ -236,7 +238,7 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
         clips, motions = rotation_clips(args.source, args.clips, s.width, s.height, seed=args.seed,
                                         flow_range=flow_range, frame_step=args.frame_step,
                                         single_frame=args.single_frame, hfov_deg=hfov,
-                                        n_fixed=s.n_fixed, edge_radius=s.edge_radius)
+                                        n_fixed=s.n_fixed, edge_radius=s.edge_radius, gain_band=s.gain_band)
     except ValueError as exc:
         raise DataError(f"eval-rotation: {exc}") from exc
     res = evaluate_clips(model, [c.tensors for c in clips], s, device=args.device)
@@ -246,7 +248,8 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
             row.update(source_motion_m=m[0], source_motion_deg=m[1])
     res.update(source=args.source, weights=args.weights or "untrained", step=ck.get("step") if args.weights else None,
                resolution=f"{s.width}x{s.height}", virtual_hfov_deg=hfov, seed=args.seed,
-               flow_range_grid_px=list(flow_range), single_frame=args.single_frame,
+               flow_range_grid_px=list(flow_range), single_frame=args.single_frame, brightness=args.brightness,
+               brightness_band=list(s.brightness_band),
                frame_step=None if args.single_frame or args.source == "synthetic" else args.frame_step)
     if args.source == "synthetic":
         res["first_seed"] = HELD_OUT_SEED_START
@@ -389,7 +392,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,
                      global_iterations=args.global_iterations, zero_motion=args.zero_motion, precision=precision,
-                     keyframe_flow=args.keyframe_flow)
+                     keyframe_flow=args.keyframe_flow, brightness=args.brightness)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
     try:
@@ -398,7 +401,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
                                         max_frames=args.max_frames, sensors=args.sensors, onnx_dir=args.onnx,
                                         global_iterations=args.global_iterations, solver=args.solver,
                                         zero_motion=args.zero_motion, precision=precision,
-                                        keyframe_flow=args.keyframe_flow)
+                                        keyframe_flow=args.keyframe_flow, brightness=args.brightness)
         else:
             timing = launch(args.dataset, out, opt)
     except RunFailed as exc:
@@ -499,6 +502,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                    help="dvi: motion-filter threshold, the mean flow to the last keyframe in 1/8-grid pixels "
                         "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
+    r.add_argument("--brightness", choices=["auto", "off"], default="auto",
+                   help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame, "
+                        "that brings its mean brightness into the band the network was trained on (our "
+                        "renders: 0.18-0.35 of full scale; real cameras are often brighter); off: as delivered")
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
                         "(temporal + spatial edges, batch LM); writes global.tum. Its edges start from fresh GRU "
@@ -557,6 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset clips with --imu: the bias they preintegrate at. auto: the ground truth's "
                         "(EuRoC has it), else zero (a calibrated IMU); estimate: without one in the ground "
                         "truth, the gyro bias from the ground-truth rotation; zero: always zero")
+    c.add_argument("--brightness", choices=["auto", "off"], default="auto",
+                   help="dataset clips: auto scales each clip by one gain that brings its first frame into the "
+                        "brightness band the network was trained on, as a learned run does; off: as recorded")
     c.add_argument("--json", action="store_true")
     c.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     c.add_argument("--resolution", type=parse_resolution, default=None,
@@ -594,6 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feature-metric factor")
     o.add_argument("--resolution", type=parse_resolution, default=None,
                    help="WxH of the clips (a multiple of 8); default: the checkpoint's training size")
+    o.add_argument("--brightness", choices=["auto", "off"], default="auto",
+                   help="auto scales each clip by one gain that brings its first view into the brightness band "
+                        "the network was trained on, as a learned run does; off: as the source delivers them")
     o.add_argument("--raw-weights", action="store_true")
     o.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda[:k]")
     o.add_argument("--json", action="store_true")

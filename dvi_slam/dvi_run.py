@@ -98,13 +98,24 @@ def backend_config(window: int = 8, zero_motion: bool = True):
                           zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
 
 
-def frontend_config(iterations: int = 4, global_iterations: int = 0, keyframe_flow: float | None = None):
+BRIGHTNESS_MODES = ("auto", "off")
+
+
+def frontend_config(iterations: int = 4, global_iterations: int = 0, keyframe_flow: float | None = None,
+                    brightness: str = "auto", train_config: dict | None = None):
     """The learned frontend's settings of a run (sequential and processes alike); ``keyframe_flow`` None keeps
-    the frontend's own motion-filter threshold."""
+    the frontend's own motion-filter threshold; ``brightness`` auto brings the run's first frame into the
+    brightness band the network (``train_config``: its checkpoint's) was trained on, off leaves the images
+    as they are (:mod:`frontend.brightness`)."""
+    from frontend.brightness import trained_brightness_band
     from frontend.dvi_frontend import DviFrontendConfig
 
+    if brightness not in BRIGHTNESS_MODES:
+        raise ValueError(f"brightness must be one of {BRIGHTNESS_MODES}, got {brightness!r}")
     optional = {} if keyframe_flow is None else {"keyframe_flow": keyframe_flow}
-    return DviFrontendConfig(iterations=iterations, global_iterations=global_iterations, **optional)
+    band = trained_brightness_band(train_config) if brightness == "auto" else None
+    return DviFrontendConfig(iterations=iterations, global_iterations=global_iterations, brightness_band=band,
+                             **optional)
 
 
 GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
@@ -113,7 +124,8 @@ GLOBAL_FILE = "global.tum"  # keyframes after the global (VI-SLAM) phase
 def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, iterations: int = 4,
                        max_frames: int | None = None, onnx_dir: str | None = None, sensors: str = "mono-imu",
                        global_iterations: int = 0, solver: str = "lm", zero_motion: bool = True,
-                       precision: str = "fp32", keyframe_flow: float | None = None) -> dict:
+                       precision: str = "fp32", keyframe_flow: float | None = None,
+                       brightness: str = "auto") -> dict:
     """Run the learned system on an open sequence (at the network's resolution); ``sensors``: mono-imu,
     mono, stereo-imu, stereo (the sequence opened with both cameras), rgbd or rgbd-imu."""
     from backend.dense_vio import DenseVioBackend
@@ -126,9 +138,10 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     check_sensors(seq, sensors, seq.name)
     right = seq.cameras[1] if stereo else None
     out.mkdir(parents=True, exist_ok=True)
-    model, _ = load_network(weights, onnx_dir, precision)
+    model, train_cfg = load_network(weights, onnx_dir, precision)
     cam = seq.camera
-    fe = DviFrontend(model, cam, frontend_config(iterations, global_iterations, keyframe_flow), right_camera=right)
+    fe = DviFrontend(model, cam, frontend_config(iterations, global_iterations, keyframe_flow, brightness, train_cfg),
+                     right_camera=right)
     rate = imu_rate_hz(seq) if inertial else None
     be = DenseVioBackend(cam, seq.imu_noise if inertial else None, rate, backend_config(window, zero_motion),
                          right_camera=right, solver=solver)

@@ -170,6 +170,9 @@ def main_frontend(argv=None) -> int:
                        help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
         p.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                        help="dvi: motion-filter threshold in 1/8-grid pixels (default: the frontend's)")
+        p.add_argument("--brightness", choices=["auto", "off"], default="auto",
+                       help="dvi: auto scales the run's images by one gain that brings the first frame into "
+                            "the network's trained brightness band; off: as delivered")
 
     def run(args, seq, transport):
         if args.system == "dvi":
@@ -178,8 +181,9 @@ def main_frontend(argv=None) -> int:
             from .dvi_run import frontend_config, load_network
 
             _check_sensors(args, DVI_SENSORS)
-            model, _ = load_network(args.weights, args.onnx, args.precision)
-            fcfg = frontend_config(args.iterations, args.global_iterations, args.keyframe_flow)
+            model, train_cfg = load_network(args.weights, args.onnx, args.precision)
+            fcfg = frontend_config(args.iterations, args.global_iterations, args.keyframe_flow, args.brightness,
+                                   train_cfg)
             right = seq.cameras[1] if args.sensors.startswith("stereo") else None
             return run_dvi_frontend(transport, model, seq.camera, fcfg, idle_timeout_s=args.idle_timeout,
                                     use_depth=args.sensors.startswith("rgbd"), right_camera=right)

@@ -64,6 +64,7 @@ class RunOptions:
     zero_motion: bool = True  # backend: zero-motion updates while the body stands still
     precision: str = "fp32"  # dvi: the network's layers, fp32 | bf16 (dvi_slam.dvi_run.resolve_precision)
     keyframe_flow: float | None = None  # dvi: motion-filter threshold (grid px); None: the frontend's default
+    brightness: str = "auto"  # dvi: auto (bring the first frame into the trained brightness band) | off
 
 
 def classic_config(zero_motion: bool = True):
@@ -105,7 +106,7 @@ def process_argv(dataset: str, out: Path, opt: RunOptions, ns: str, ep: dict[str
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
         + (["--weights", opt.weights] if opt.weights else [])
         + (["--onnx", opt.onnx] if opt.onnx else [])
-        + (["--precision", opt.precision] if opt.system == "dvi" else [])
+        + (["--precision", opt.precision, "--brightness", opt.brightness] if opt.system == "dvi" else [])
         + (["--keyframe-flow", str(opt.keyframe_flow)] if opt.system == "dvi" and opt.keyframe_flow is not None
            else [])
         + (["--global-iterations", str(opt.global_iterations)] if opt.global_iterations else []),
@@ -235,7 +236,7 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         duration = float(seq.frame_times[n_run - 1] - seq.frame_times[0])
     metrics = {"system": opt.system, "sensors": opt.sensors, "solver": opt.solver, "dataset": seq.name,
                "resolution": resolution_text(opt.resolution),
-               **({"precision": opt.precision} if opt.system == "dvi" else {}),
+               **({"precision": opt.precision, "brightness": opt.brightness} if opt.system == "dvi" else {}),
                **({"keyframe_flow": opt.keyframe_flow} if opt.keyframe_flow is not None else {}),
                "window": opt.window, **({"iterations": opt.iterations} if opt.system == "dvi" else {}),
                "mode": "sequential" if sequential else "processes", "frames": len(traj),

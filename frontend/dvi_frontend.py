@@ -24,6 +24,7 @@ from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, 
 from dvi_common.transport.codec import DEFAULT_MAX_MESSAGE_BYTES
 
 from . import lie_torch as lie
+from .brightness import apply_gain, brightness_gain
 from .clip_solver import DISP_INIT, grid_intrinsics, grid_inverse_depth, motion_input
 from .net.corr import CorrPyramid
 from .net.model import ENCODER_STRIDE
@@ -60,6 +61,9 @@ class DviFrontendConfig:
         iterations: network + backend iterations per new keyframe; feature_metric: send w^f and F^a.
         global_iterations: iterations of the global (VI-SLAM) phase at the end of the run (0: VIO only);
         spatial_max_flow, spatial_per_keyframe: spatial edges of the global frame graph.
+        brightness_band: (low, high) mean brightness the network was trained on: the first frame fixes one
+            gain for the run that brings it into the band (:mod:`frontend.brightness`); None: images as
+            delivered.
     """
 
     keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
@@ -70,6 +74,7 @@ class DviFrontendConfig:
     global_iterations: int = 0
     spatial_max_flow: float = SPATIAL_MAX_FLOW_GRID_PX
     spatial_per_keyframe: int = 2
+    brightness_band: tuple[float, float] | None = None
 
 
 @dataclass
@@ -122,6 +127,7 @@ class DviFrontend:
         self.archive: dict[int, _Keyframe] = {}  # every keyframe, with a global phase (no appearance kept)
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
+        self.gain: float | None = None  # the run's brightness gain, fixed by the first frame (brightness_band)
 
     # ------------------------------------------------------------------------------------ keyframes
     def check_images(self, frame: int, image: np.ndarray | None, right_image: np.ndarray | None = None,
@@ -147,7 +153,15 @@ class DviFrontend:
         """Encode a grey uint8 image (H,W) (and the right one of a stereo rig); keep it as a keyframe when it
         moved enough. Returns True if kept."""
         images = self.check_images(frame, image, right_image)
-        x = torch.from_numpy(np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images]))[:, None]
+        x = np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images])
+        if self.cfg.brightness_band is not None:
+            if self.gain is None:
+                self.gain = brightness_gain(float(x[0].mean()), self.cfg.brightness_band)
+                if self.gain != 1.0:
+                    log.info("brightness %.3f is outside the trained band %.2f-%.2f: images scaled by %.3f",
+                             float(x[0].mean()), *self.cfg.brightness_band, self.gain)
+            x = apply_gain(x, self.gain)
+        x = torch.from_numpy(x)[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)
         kf = _Keyframe(frame, float(t), enc.fmap[0], enc.net0[0], enc.inp[0],
                        None if enc.app is None else enc.app[0], right_fmap=enc.fmap[1] if len(images) > 1 else None)

@@ -24,6 +24,7 @@ import numpy as np
 from dvi_common.errors import DataError
 from dvi_common.geometry import make_T
 
+from .brightness import apply_gain, brightness_gain
 from .train.data import ClipTensors, make_clip_tensors
 
 VIRTUAL_HFOV_DEG = 52.0  # the virtual camera's horizontal field of view (the EuRoC / our source: 79 deg)
@@ -210,10 +211,13 @@ ROTATION_FLOW_GRID_PX = (1.0, 3.0)  # mean consecutive flow drawn per clip (grid
 def rotation_clips(source: str, n_clips: int, width: int, height: int, seed: int = 0,
                    flow_range: tuple[float, float] = ROTATION_FLOW_GRID_PX, n_frames: int = 7,
                    frame_step: int = 2, single_frame: bool = False, hfov_deg: float = VIRTUAL_HFOV_DEG,
-                   n_fixed: int = 2, edge_radius: int = 2, synthetic_seed0: int | None = None):
+                   n_fixed: int = 2, edge_radius: int = 2, synthetic_seed0: int | None = None,
+                   gain_band: tuple[float, float] | None = None):
     """Pure-rotation clips from a recording (EuRoC ASL folder) or, with ``source == "synthetic"``, from
     views rendered in held-out worlds (seeds from ``synthetic_seed0``). Clip k's rotation and target flow
-    come from ``default_rng([seed, k])`` whatever the source, so two sources' clips pair up.
+    come from ``default_rng([seed, k])`` whatever the source, so two sources' clips pair up. ``gain_band``:
+    each clip's views scaled by one gain that brings its first view's mean brightness into the band (as a
+    learned run does; :mod:`frontend.brightness`), None: as the source delivers them.
 
     Returns (list of RotationClip, per-clip source motions (translation m, rotation deg) or None)."""
     lo, hi = flow_range
@@ -231,5 +235,10 @@ def rotation_clips(source: str, n_clips: int, width: int, height: int, seed: int
     for k, images in enumerate(sources):
         rng = np.random.default_rng([seed, k])
         target = float(rng.uniform(lo, hi)) * GRID_STRIDE
-        clips.append(rotation_clip(images, src, rng, width, height, target, hfov_deg, n_fixed, edge_radius))
+        rc = rotation_clip(images, src, rng, width, height, target, hfov_deg, n_fixed, edge_radius)
+        if gain_band is not None:
+            imgs = rc.tensors.images
+            rc.tensors.images = imgs.new_tensor(apply_gain(imgs.numpy(), brightness_gain(float(imgs[0].mean()),
+                                                                                          gain_band)))
+        clips.append(rc)
     return clips, motions

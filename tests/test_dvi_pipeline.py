@@ -488,6 +488,25 @@ def test_keyframe_flow_reaches_the_frontend_process(tmp_path):
     assert r.returncode == 2 and "finite number >= 0" in r.stderr, r.stderr
 
 
+def test_brightness_reaches_the_frontend_process(tmp_path):
+    """``run --brightness`` in process mode: the frontend's argv carries it (auto by default) and its parser
+    takes it; another word is a usage error."""
+    from dvi_slam.run import RunOptions, process_argv
+
+    default = process_argv(str(tmp_path / "missing"), tmp_path / "out", RunOptions(system="dvi"), "ns", _ENDPOINTS)
+    assert default["frontend"][default["frontend"].index("--brightness") + 1] == "auto"
+    opt = RunOptions(system="dvi", sensors="mono-imu", brightness="off")
+    argv = process_argv(str(tmp_path / "missing"), tmp_path / "out", opt, "ns", _ENDPOINTS)["frontend"]
+    assert argv[argv.index("--brightness") + 1] == "off"
+    r = _frontend_process(argv)
+    assert r.returncode == 2 and "not a folder" in r.stderr, r.stderr
+    bad = argv[:argv.index("--brightness") + 1] + ["dim"] + argv[argv.index("--brightness") + 2:]
+    r = _frontend_process(bad)
+    assert r.returncode == 2 and "invalid choice" in r.stderr, r.stderr
+    classic = process_argv(str(tmp_path / "missing"), tmp_path / "out", RunOptions(), "ns", _ENDPOINTS)
+    assert "--brightness" not in classic["frontend"]
+
+
 def _state(seq: int):
     from dvi_common.payloads import Header, StatePayload
 

@@ -1,0 +1,45 @@
+"""Bringing a recording's brightness into the range the network was trained on.
+
+The network's context encoder has no normalisation layer, so its input's absolute brightness matters. Our
+rendered rooms are dark (the mean grey level of training clips is about a quarter of full scale), while
+real cameras with auto-exposure deliver brighter images: the shipped EuRoC V1_01 excerpt reads 0.57. On
+24 pure-rotation clips of those real frames the shipped weights end 1.55 deg off in the mean (0.59 median);
+brought to the band's upper edge (this module's rule) 1.21 / 0.52 deg, and scaled further, to the training
+median, 0.96 / 0.47 deg (README, "Real pixels under pure rotation"). So a learned run scales each sequence
+by one gain, fixed from its first frame, that brings a mean brightness outside the trained band to the
+band's nearer edge; inside the band the images pass as they are (so runs on our renders are unchanged).
+One gain per sequence (not per frame) keeps the brightness constancy between frames that the correlation
+and the feature-metric residual rely on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RENDERED_BRIGHTNESS_BAND = (0.16, 0.37)
+"""Mean brightness (grey / 255) of the generator's standard training clips, 5th to 95th percentile (100
+clips at 320x192, seeds 0-99: median 0.258, 0.161-0.370; tests/test_brightness.py checks the generator
+still renders inside it). A network trained without ``brightness_range`` has seen these; a band as narrow
+as the 10th-90th percentile (0.18-0.35) also moved rendered clips, to mixed effect."""
+MIN_MEAN = 1.0 / 255.0  # a black frame gets no gain (there is nothing to scale)
+
+
+def trained_brightness_band(train_config: dict | None) -> tuple[float, float]:
+    """The band of mean brightness a checkpoint's network was trained on: its ``brightness_range`` when it
+    set one, else the renderer's (:data:`RENDERED_BRIGHTNESS_BAND`). ``train_config``: the checkpoint's."""
+    rng = (train_config or {}).get("brightness_range")
+    return RENDERED_BRIGHTNESS_BAND if rng is None else (float(rng[0]), float(rng[1]))
+
+
+def brightness_gain(mean: float, band: tuple[float, float]) -> float:
+    """The gain that takes an image of mean brightness ``mean`` (grey / 255) to the nearer edge of ``band``
+    (1 inside it, and for an all-black image)."""
+    if not np.isfinite(mean) or mean < MIN_MEAN:
+        return 1.0
+    lo, hi = band
+    return float(np.clip(mean, lo, hi) / mean)
+
+
+def apply_gain(images: np.ndarray, gain: float) -> np.ndarray:
+    """Float images in [0, 1] scaled by ``gain`` and clipped to [0, 1] (a raised dark image saturates)."""
+    return images if gain == 1.0 else np.clip(images * gain, 0.0, 1.0)
