@@ -117,13 +117,13 @@ def cmd_train(args: argparse.Namespace) -> int:
                              device=args.device, data=args.data, state_noise=args.state_noise, lr=args.lr,
                              ema_decay=args.ema_decay)
     trainer = Trainer(args.out, tcfg, net_config_from(net_d))
-    # SIGTERM, SIGHUP and SIGINT finish the step in progress, write the checkpoint and stop. SIGINT too: a
-    # job started in the background of a non-interactive shell ignores it otherwise. A second SIGINT stops
-    # at once (the trainer still writes the checkpoint of the last finished step).
+    # SIGTERM, SIGHUP and SIGINT finish the step in progress, write the checkpoint and stop (every rank of a
+    # distributed run together). SIGINT too: a job started in the background of a non-interactive shell
+    # ignores it otherwise. Repeated signals change nothing (torchrun forwards a Ctrl-C a second time); to
+    # stop at once, SIGKILL: last.pt then holds the last periodic checkpoint.
     def stop(signum, _frame):
-        if signum == signal.SIGINT and trainer.stop_requested:
-            raise KeyboardInterrupt
-        logging.getLogger(__name__).warning("signal %d: stopping after this step", signum)
+        if not trainer.stop_requested:
+            logging.getLogger(__name__).warning("signal %d: stopping after this step", signum)
         trainer.request_stop()
 
     for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
@@ -242,6 +242,11 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise DataError(f"eval-rotation: {exc}") from exc
     res = evaluate_clips(model, [c.tensors for c in clips], s, device=args.device)
+    # the two fixed poses share one centre, so a clip has no scale: its translation error means nothing
+    for key in [k for k in res if k.startswith("pose_err")]:
+        del res[key]
+    for row in res["per_clip"]:
+        row.pop("pose_err_init"), row.pop("pose_err_final")
     for row, c, m in zip(res["per_clip"], clips, motions):
         row.update(step_deg=c.step_deg, mean_flow_px=c.mean_flow_px)
         if m is not None:
@@ -505,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--brightness", choices=["auto", "off"], default="auto",
                    help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame, "
                         "that brings its mean brightness into the band the network was trained on (our "
-                        "renders: 0.18-0.35 of full scale; real cameras are often brighter); off: as delivered")
+                        "renders: 0.16-0.37 of full scale; real cameras are often brighter); off: as delivered")
     r.add_argument("--global-iterations", type=int, default=0,
                    help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
                         "(temporal + spatial edges, batch LM); writes global.tum. Its edges start from fresh GRU "

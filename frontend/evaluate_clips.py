@@ -42,14 +42,14 @@ class ClipEvalSettings:
     variety: str = "standard"  # synthetic clips: the world family (dvi_common.synth.generator.WORLD_VARIETIES)
     imu_bias: str = "auto"  # dataset IMU clips: auto | estimate | zero (IMU_BIAS_MODES)
     brightness: str = "auto"  # dataset clips: auto (each clip's first frame into brightness_band) | off
-    brightness_band: tuple[float, float] = RENDERED_BRIGHTNESS_BAND  # the network's (settings_for_checkpoint)
+    brightness_band: tuple[float, float] | None = RENDERED_BRIGHTNESS_BAND  # the network's (settings_for_checkpoint)
 
     @property
     def gain_band(self) -> tuple[float, float] | None:
         """The band dataset clips are brought into, or None (``brightness`` off)."""
         if self.brightness not in ("auto", "off"):
             raise ValueError(f"brightness must be auto or off, got {self.brightness!r}")
-        return self.brightness_band if self.brightness == "auto" else None
+        return self.brightness_band if self.brightness == "auto" else None  # None also for a data-trained net
 
     @property
     def with_imu(self) -> bool:
@@ -83,8 +83,10 @@ def dataset_clips(path: str, s: ClipEvalSettings) -> list[ClipTensors]:
         raise DataError(f"only {len(ok)} frames inside the ground-truth time range; a clip needs {span + 1}", path)
     starts = np.linspace(ok[0], ok[-1] - span, min(s.clips, len(ok) - span)).astype(int)
     bias_at = clip_bias_source(seq, s.imu_bias) if s.with_imu else None
+    # one gain for the sequence, from its first frame, as a learned run fixes it
+    gain = brightness_gain(float(seq.frame(int(ok[0])).images[seq.camera.name].mean()) / 255.0, s.gain_band)
     return [sequence_clip(seq, st + np.arange(s.frames) * s.frame_step, s.fixed_poses, s.edge_radius, s.with_imu,
-                          path, bias_at, s.gain_band) for st in starts]
+                          path, bias_at, gain) for st in starts]
 
 
 def frames_with_ground_truth(seq, path) -> np.ndarray:
@@ -98,19 +100,17 @@ def frames_with_ground_truth(seq, path) -> np.ndarray:
 
 
 def sequence_clip(seq, idx: np.ndarray, n_fixed: int, edge_radius: int, with_imu: bool, path,
-                  bias_at=None, gain_band: tuple[float, float] | None = None) -> ClipTensors:
+                  bias_at=None, gain: float = 1.0) -> ClipTensors:
     """The clip of frames ``idx`` of an open sequence (first camera): images, GT poses, depth when the
     dataset has it, and preintegrated IMU terms when ``with_imu``, at the bias ``bias_at(t)`` gives for the
-    clip start (default: the ground truth's where it carries one, e.g. EuRoC; else zero). ``gain_band``: the
-    images scaled by one gain that brings the first frame's mean brightness into it (as a learned run does;
-    :mod:`frontend.brightness`)."""
+    clip start (default: the ground truth's where it carries one, e.g. EuRoC; else zero). ``gain``: the
+    images' brightness gain (:mod:`frontend.brightness`; :func:`dataset_clips` fixes one per sequence)."""
     from dvi_common.errors import DataError
 
     gt, cam = seq.ground_truth, seq.camera
     frames = [seq.frame(int(i)) for i in idx]
     imgs = np.stack([f.images[cam.name] for f in frames]).astype(np.float32) / 255.0
-    if gain_band is not None:
-        imgs = apply_gain(imgs, brightness_gain(float(imgs[0].mean()), gain_band))
+    imgs = apply_gain(imgs, gain)
     T_wb = interpolate_poses(seq.frame_times[idx], gt.t, gt.T)
     depth = None if any(f.depth is None for f in frames) else np.stack([f.depth for f in frames])
     T_wc = T_wb @ cam.T_bc

@@ -152,14 +152,19 @@ def recorded_sources(path: str, n_clips: int, n_frames: int, frame_step: int, si
     """Source images of a recording (raw cam0, with its calibration) for ``n_clips`` clips, evenly spaced.
 
     Each clip takes ``n_frames`` frames ``frame_step`` apart (their own sensor noise), which needs a camera
-    standing still: with ground truth, a clip whose camera moves more than STATIC_TRANSLATION_MAX_M or
-    turns more than STATIC_ROTATION_MAX_DEG is refused (DataError). ``single_frame`` uses the clip's first
+    standing still, shown by the ground truth: a clip whose camera moves more than STATIC_TRANSLATION_MAX_M or
+    turns more than STATIC_ROTATION_MAX_DEG, or lies outside the ground truth, is refused (DataError), and so
+    is a recording without ground truth. The motion left under those limits is not modelled: on the shipped
+    excerpt it reads up to 0.17 deg, which may be the ground truth's own noise (a MAV on the ground); one
+    frame for every view, which has no motion at all, scores the same (README). ``single_frame`` uses the clip's first
     frame for every view instead (any recording; the views then share one noise pattern, which is easier).
     Returns (SourceCamera, list of image lists, list of (translation m, rotation deg) motions or None).
     """
     from dvi_common.data.euroc import EurocOptions, EurocSequence
     from dvi_common.geometry import interpolate_poses
 
+    if frame_step < 1:
+        raise DataError(f"frame step must be at least 1, got {frame_step}", path)
     seq = EurocSequence(path, EurocOptions(stereo=False, undistort=False))
     if not seq.cameras:
         raise DataError("no camera images", path)
@@ -170,12 +175,18 @@ def recorded_sources(path: str, n_clips: int, n_frames: int, frame_step: int, si
         raise DataError(f"{len(seq)} frames; a clip needs {span + 1}", path)
     starts = np.linspace(0, len(seq) - 1 - span, min(n_clips, len(seq) - span)).astype(int)
     gt = seq.ground_truth
+    if gt is None and not single_frame:
+        raise DataError("no ground truth to check that the camera stands still over a clip's frames: use "
+                        "--single-frame", path)
     sources, motions = [], []
     for st in starts:
         idx = np.full(n_frames, st) if single_frame else st + np.arange(n_frames) * frame_step
         motion = None
-        if gt is not None and not single_frame:
-            t = np.clip(seq.frame_times[idx], gt.t[0], gt.t[-1])
+        if not single_frame:
+            t = seq.frame_times[idx]
+            if t[0] < gt.t[0] or t[-1] > gt.t[-1]:
+                raise DataError(f"frames {idx[0]}-{idx[-1]} lie outside the ground truth's time span, so nothing "
+                                "shows the camera standing still there: use --single-frame", path)
             T = interpolate_poses(t, gt.t, gt.T)
             rel = np.linalg.inv(T[0]) @ T
             dt = float(np.linalg.norm(rel[:, :3, 3], axis=1).max())
@@ -216,8 +227,9 @@ def rotation_clips(source: str, n_clips: int, width: int, height: int, seed: int
     """Pure-rotation clips from a recording (EuRoC ASL folder) or, with ``source == "synthetic"``, from
     views rendered in held-out worlds (seeds from ``synthetic_seed0``). Clip k's rotation and target flow
     come from ``default_rng([seed, k])`` whatever the source, so two sources' clips pair up. ``gain_band``:
-    each clip's views scaled by one gain that brings its first view's mean brightness into the band (as a
-    learned run does; :mod:`frontend.brightness`), None: as the source delivers them.
+    the views scaled by one gain per sequence that brings its first source image's mean brightness into the
+    band, as a learned run fixes it (:mod:`frontend.brightness`): one for a recording, one per rendered world;
+    None: as the source delivers them.
 
     Returns (list of RotationClip, per-clip source motions (translation m, rotation deg) or None)."""
     lo, hi = flow_range
@@ -236,9 +248,8 @@ def rotation_clips(source: str, n_clips: int, width: int, height: int, seed: int
         rng = np.random.default_rng([seed, k])
         target = float(rng.uniform(lo, hi)) * GRID_STRIDE
         rc = rotation_clip(images, src, rng, width, height, target, hfov_deg, n_fixed, edge_radius)
-        if gain_band is not None:
-            imgs = rc.tensors.images
-            rc.tensors.images = imgs.new_tensor(apply_gain(imgs.numpy(), brightness_gain(float(imgs[0].mean()),
-                                                                                          gain_band)))
+        first = sources[0 if source != "synthetic" else k][0]  # the sequence's first image
+        gain = brightness_gain(float(first.mean()) / 255.0, gain_band)
+        rc.tensors.images = rc.tensors.images.new_tensor(apply_gain(rc.tensors.images.numpy(), gain))
         clips.append(rc)
     return clips, motions

@@ -26,6 +26,8 @@ def test_the_gain_brings_a_mean_to_the_nearer_edge_of_the_band():
     assert brightness_gain(0.8, band) == pytest.approx(0.5)
     assert brightness_gain(0.1, band) == pytest.approx(2.0)
     assert brightness_gain(0.0, band) == 1.0 and brightness_gain(float("nan"), band) == 1.0
+    assert brightness_gain(0.8, None) == 1.0  # no band: as recorded
+    assert brightness_gain(0.01, band) == 4.0  # a nearly black first frame is raised no further than GAIN_LIMITS
     raised = apply_gain(np.array([0.1, 0.6]), 2.0)
     assert np.allclose(raised, [0.2, 1.0])  # saturates at full scale
 
@@ -33,6 +35,8 @@ def test_the_gain_brings_a_mean_to_the_nearer_edge_of_the_band():
 def test_the_band_is_the_checkpoints_brightness_range_or_the_renderers():
     assert trained_brightness_band({}) == RENDERED_BRIGHTNESS_BAND == trained_brightness_band(None)
     assert trained_brightness_band({"brightness_range": [0.15, 0.65]}) == (0.15, 0.65)
+    assert trained_brightness_band({"data": "/data/tum"}) is None  # trained on recorded images: left as they are
+    assert frontend_config(brightness="auto", train_config={"data": "/data/tum"}).brightness_band is None
     assert frontend_config(brightness="auto", train_config={"brightness_range": [0.1, 0.5]}).brightness_band == (0.1, 0.5)
     assert frontend_config(brightness="off").brightness_band is None
     with pytest.raises(ValueError, match="brightness"):

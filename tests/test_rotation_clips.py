@@ -58,6 +58,17 @@ def test_ground_truth_flow_aligns_the_rotated_views():
     # the clip's ground-truth correspondences are the same homography on the grid (translation is zero)
     assert float(rc.tensors.G_gt[:, :3, 3].abs().max()) < 1e-9
     assert rc.mean_flow_px == pytest.approx(6.0, rel=0.02)
+    Kg = np.diag([1 / 8, 1 / 8, 1.0]) @ K  # grid intrinsics: full-resolution pixels / 8 (pixel centres)
+    Kg[:2, 2] = (K[:2, 2] + 0.5) / 8 - 0.5
+    ii, jj = rc.tensors.ii.numpy(), rc.tensors.jj.numpy()
+    h, w = rc.tensors.coords_gt.shape[1:3]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    for e in (0, len(ii) - 1):
+        R_ji = G[jj[e], :3, :3] @ G[ii[e], :3, :3].T
+        y = Kg @ R_ji @ np.linalg.inv(Kg) @ x
+        y = (y[:2] / y[2]).T.reshape(h, w, 2)
+        assert np.allclose(rc.tensors.coords_gt[e].double().numpy(), y, atol=2e-3), e
 
 
 def test_rotations_hit_the_target_flow_and_shrink_to_stay_inside_the_source():
@@ -93,7 +104,9 @@ def test_real_excerpt_sources_stand_still_and_a_moving_recording_is_refused(tmp_
     assert (src.width, src.height) == (752, 480) and np.any(src.distortion)  # raw images, raw calibration
     assert len(sources) == 2 and all(len(s) == 7 and s[0].shape == (480, 752) for s in sources)
     assert not np.array_equal(sources[0][0], sources[0][1])  # consecutive frames: their own sensor noise
-    assert all(m[0] < 0.005 and m[1] < 0.25 for m in motions)
+    assert all(m is not None for m in motions)  # checked against the ground truth
+    with pytest.raises(DataError, match="frame step"):
+        recorded_sources(str(EUROC_EXCERPT), 1, 7, 0)
 
     from dvi_common.synth.asl_writer import write_asl
     from dvi_common.synth.generator import SynthConfig
@@ -104,6 +117,11 @@ def test_real_excerpt_sources_stand_still_and_a_moving_recording_is_refused(tmp_
         recorded_sources(str(moving), 1, 7, 2)
     _, single, motions = recorded_sources(str(moving), 1, 7, 2, single_frame=True)
     assert all(np.array_equal(single[0][0], im) for im in single[0]) and motions == [None]
+    import shutil
+
+    shutil.rmtree(moving / "state_groundtruth_estimate0")  # write_asl returns mav0/; nothing then shows the camera still
+    with pytest.raises(DataError, match="no ground truth"):
+        recorded_sources(str(moving), 1, 7, 2)
 
 
 @needs_excerpt
@@ -114,11 +132,12 @@ def test_eval_rotation_command_reports_rotation_and_flow_errors():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["clips"] == 2 and out["weights"] == "untrained" and out["virtual_hfov_deg"] == 52.0
+    assert not any(k.startswith("pose_err") for k in out)  # a clip without scale has no translation error
     for row in out["per_clip"]:
         assert row["rot_err_init_deg"] > 0 and np.isfinite(row["rot_err_final_deg"])
         # zero flow's error is the motion: consecutive views' flow on the radius-1 edges, twice that on radius 2
         assert row["mean_flow_px"] < row["flow_epe_init"] < 2 * row["mean_flow_px"]
-        assert row["source_motion_m"] < 0.005
+        assert "source_motion_deg" in row and "pose_err_final" not in row
     bad = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "eval-rotation", "synthetic", "--single-frame"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "single-frame" in bad.stderr

@@ -42,3 +42,29 @@ def test_a_signal_stops_training_after_the_step_with_a_checkpoint(tmp_path, sig)
     steps = [int(line.split(",")[0]) for line in (out / "log.csv").read_text().splitlines()[1:]]
     ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
     assert ck["step"] == steps[-1] >= 2
+
+
+def _rank_answer(rank: int, init: str, flags: tuple[bool, bool], out: str) -> None:
+    import torch.distributed as dist
+
+    from frontend.train.trainer import any_rank
+
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        answer = any_rank(flags[rank], torch.device("cpu"), True)
+    finally:
+        dist.destroy_process_group()
+    with open(f"{out}.{rank}", "w") as f:
+        f.write(str(answer))
+
+
+@pytest.mark.parametrize("flags", [(False, True), (True, False), (False, False)])
+def test_a_stop_asked_on_any_rank_stops_every_rank(tmp_path, flags):
+    """Two gloo ranks: when one rank was signalled, both decide to stop, so neither waits in an all-reduce
+    the other never joins."""
+    import torch.multiprocessing as mp
+
+    out = str(tmp_path / "answer")
+    mp.spawn(_rank_answer, args=(f"file://{tmp_path / 'rendezvous'}", flags, out), nprocs=2, join=True)
+    answers = [open(f"{out}.{r}").read() for r in range(2)]
+    assert answers == [str(any(flags))] * 2

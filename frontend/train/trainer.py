@@ -105,6 +105,15 @@ KICK_SEED_OFFSET = 1 << 40  # state-kick generator seed = clip seed + this (clip
 FEATURE_GN_SEED_OFFSET = 1 << 41  # the feature loss's shifts: their own stream, like the kicks
 
 
+def any_rank(flag: bool, device, distributed: bool) -> bool:
+    """Whether ``flag`` holds on any rank of the process group (every rank gets the same answer); the flag
+    itself without one. The reduction runs on ``device`` (NCCL needs CUDA tensors) and its result is read."""
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    if distributed:
+        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+    return bool(t.item() > 0.5)
+
+
 def lr_factor(step: int, total: int) -> float:
     """Learning-rate multiplier: linear warm-up over the first 1 %, then linear decay to 0 at ``total``."""
     warm = max(1, int(WARMUP_FRACTION * total))
@@ -348,7 +357,9 @@ class Trainer:
         return ClipEvalSettings(clips=c.validate_clips, frames=c.frames, iters=c.iters, width=c.width,
                                 height=c.height, edge_radius=c.edge_radius, n_fixed=c.n_fixed,
                                 fm_mode=self.fm_mode(), imu_mode=self.imu_mode(),
-                                imu_bias="zero")  # as the training clips: zero bias (dataset_source)
+                                imu_bias="zero",  # as the training clips: zero bias (dataset_source)
+                                brightness="off")  # recorded validation clips as recorded, as trained on
+
 
     def _validate(self) -> dict:
         """Validate the weights being trained (their average when kept) at this step; see :class:`Validator`."""
@@ -484,15 +495,12 @@ class Trainer:
         self._stop_requested = True
 
     def _time_is_up(self, t_start: float, max_seconds: float | None) -> bool:
-        """Whether to stop for ``max_seconds`` or a :meth:`request_stop`; decided by rank 0 for every rank
-        (they must stop together)."""
+        """Whether to stop for ``max_seconds`` or a :meth:`request_stop`. Every rank stops when any one
+        asks (they must stop together: a rank left in the next step's all-reduce would wait forever)."""
         if max_seconds is None and not self.dist.enabled:
             return self._stop_requested
         late = max_seconds is not None and time.time() - t_start > max_seconds
-        flag = torch.tensor([1.0 if late or self._stop_requested else 0.0])
-        if self.dist.enabled:
-            torch.distributed.broadcast(flag.to(self.device), src=0)
-        return bool(flag.item() > 0.5)
+        return any_rank(late or self._stop_requested, self.device, self.dist.enabled)
 
     def run(self, max_steps: int | None = None, max_seconds: float | None = None, progress: bool = True) -> int:
         """Train until ``cfg.steps`` (or ``max_steps`` more, or ``max_seconds``); returns the step reached.
@@ -515,8 +523,10 @@ class Trainer:
             try:
                 m = self.train_step()
             except KeyboardInterrupt:
-                self._save()
-                log.info("interrupted: checkpoint written at step %d", self.step)
+                # the step may have stopped half-way through its update (weights, optimiser, average): keep
+                # the last checkpoint, written whole, rather than save a state that is neither step
+                log.info("interrupted in step %d: last.pt keeps the last checkpoint written whole (`dvi-slam "
+                         "train` finishes the step on a signal instead)", self.step + 1)
                 raise
             self.step += 1
             if main:
