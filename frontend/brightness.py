@@ -4,8 +4,9 @@ The network's context encoder has no normalisation layer, so its input's absolut
 rendered rooms are dark (the mean grey level of training clips is about a quarter of full scale), while
 real cameras with auto-exposure deliver brighter images: the shipped EuRoC V1_01 excerpt reads 0.57. On
 24 pure-rotation clips of those real frames the shipped weights end 1.55 deg off in the mean (0.59 median);
-brought to the band's upper edge (this module's rule) 1.19 / 0.52 deg, and scaled further, to the training
-median, 0.96 / 0.47 deg (README, "Real pixels under pure rotation"). So a learned run scales each sequence
+brought to the band's upper edge (this module's rule, gain 0.65) 1.23 / 0.52 deg, and scaled further, to
+the training median (a scratch run at gain 0.42), 0.96 / 0.47 deg (README, "Real pixels under pure
+rotation"). So a learned run scales each sequence
 by one gain, fixed from its first frame, that brings a mean brightness outside the trained band to the
 band's nearer edge; inside the band the images pass as they are (so runs on our renders are unchanged).
 One gain per sequence (not per frame) keeps the brightness constancy between frames that the correlation
