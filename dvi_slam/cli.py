@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from dvi_common.errors import DataError
+from frontend.brightness import BRIGHTNESS_MODES
 
 from .processes import INFERENCE_PRECISIONS, nonnegative_float
 from .resolution import parse_resolution
@@ -145,14 +146,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval_clips(args: argparse.Namespace) -> int:
+def _network_and_clip_settings(args: argparse.Namespace, values: dict):
+    """(model, checkpoint dict or None, ClipEvalSettings from ``values``): the checkpoint ``--weights`` (its
+    weight average unless ``--raw-weights``) at its training size, or an untrained network (torch seed 0)."""
     import torch
 
-    from frontend.evaluate_clips import (ClipEvalSettings, dataset_clips, evaluate_clips, settings_for_checkpoint,
-                                         synthetic_clips)
-    from frontend.net.model import ENCODER_STRIDE, DVINet
-    from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
+    from frontend.evaluate_clips import ClipEvalSettings, settings_for_checkpoint
+    from frontend.net.model import DVINet
     from frontend.train.trainer import load_model
+
+    if args.weights:
+        model, ck = load_model(args.weights, averaged=not args.raw_weights)
+        return model, ck, settings_for_checkpoint(ck, **values)
+    torch.manual_seed(0)
+    return DVINet().eval(), None, ClipEvalSettings(**values)
+
+
+def cmd_eval_clips(args: argparse.Namespace) -> int:
+    from frontend.evaluate_clips import dataset_clips, evaluate_clips, synthetic_clips
+    from frontend.net.model import ENCODER_STRIDE
+    from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
     from frontend.train.weight_average import EMA_KEY
 
     from .resolution import stride_error
@@ -168,13 +181,7 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
                   variety=args.variety, imu_bias=args.imu_bias, brightness=args.brightness)
     if args.fm_gate_px is not None:
         values["fm_gate_px"] = args.fm_gate_px
-    if args.weights:
-        model, ck = load_model(args.weights, averaged=not args.raw_weights)
-        s = settings_for_checkpoint(ck, **values)
-    else:
-        torch.manual_seed(0)
-        model = DVINet().eval()
-        s = ClipEvalSettings(**values)
+    model, ck, s = _network_and_clip_settings(args, values)
     if args.edge_radius is not None:
         s.edge_radius = args.edge_radius
     if args.resolution is not None:
@@ -203,13 +210,10 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_rotation(args: argparse.Namespace) -> int:
-    import torch
-
-    from frontend.evaluate_clips import ClipEvalSettings, evaluate_clips, settings_for_checkpoint
-    from frontend.net.model import ENCODER_STRIDE, DVINet
+    from frontend.evaluate_clips import evaluate_clips
+    from frontend.net.model import ENCODER_STRIDE
     from frontend.rotation_clips import ROTATION_FLOW_GRID_PX, VIRTUAL_HFOV_DEG, rotation_clips
     from frontend.train.data import HELD_OUT_SEED_START
-    from frontend.train.trainer import load_model
 
     from .resolution import stride_error
 
@@ -225,13 +229,7 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
     if not 0 < hfov < 180:
         raise DataError(f"eval-rotation: --hfov-deg must be inside (0, 180), got {hfov:g}")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, brightness=args.brightness)
-    if args.weights:
-        model, ck = load_model(args.weights, averaged=not args.raw_weights)
-        s = settings_for_checkpoint(ck, **values)
-    else:
-        torch.manual_seed(0)
-        model = DVINet().eval()
-        s = ClipEvalSettings(**values)
+    model, ck, s = _network_and_clip_settings(args, values)
     if args.resolution is not None:
         s.width, s.height = args.resolution
     try:
@@ -282,22 +280,13 @@ def cmd_confidence(args: argparse.Namespace) -> int:
 
     from frontend.clip_solver import run_clip
     from frontend.confidence_plots import confidence_summary, mean_confidence_summary, write_confidence_report
-    from frontend.evaluate_clips import ClipEvalSettings, dataset_clips, settings_for_checkpoint, synthetic_clips
-    from frontend.net.model import DVINet
-    from frontend.train.trainer import load_model
-
+    from frontend.evaluate_clips import dataset_clips, synthetic_clips
     from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
 
     if args.clips < 1:
         raise SystemExit("--clips must be at least 1")
     values = dict(clips=args.clips, iters=args.iters, fm_mode="learned")
-    if args.weights:
-        model, ck = load_model(args.weights, averaged=not args.raw_weights)
-        s = settings_for_checkpoint(ck, **values)
-    else:
-        torch.manual_seed(0)
-        model = DVINet().eval()
-        s = ClipEvalSettings(**values)
+    model, ck, s = _network_and_clip_settings(args, values)
     seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     summaries = []
@@ -507,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                    help="dvi: motion-filter threshold, the mean flow to the last keyframe in 1/8-grid pixels "
                         "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
-    r.add_argument("--brightness", choices=["auto", "off"], default="auto",
+    r.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
                    help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame, "
                         "that brings its mean brightness into the band the network was trained on (our "
                         "renders: 0.16-0.37 of full scale; real cameras are often brighter); off: as delivered")
@@ -569,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset clips with --imu: the bias they preintegrate at. auto: the ground truth's "
                         "(EuRoC has it), else zero (a calibrated IMU); estimate: without one in the ground "
                         "truth, the gyro bias from the ground-truth rotation; zero: always zero")
-    c.add_argument("--brightness", choices=["auto", "off"], default="auto",
+    c.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
                    help="dataset clips: auto scales each clip by one gain that brings its first frame into the "
                         "brightness band the network was trained on, as a learned run does; off: as recorded")
     c.add_argument("--json", action="store_true")
@@ -609,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feature-metric factor")
     o.add_argument("--resolution", type=parse_resolution, default=None,
                    help="WxH of the clips (a multiple of 8); default: the checkpoint's training size")
-    o.add_argument("--brightness", choices=["auto", "off"], default="auto",
+    o.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
                    help="auto scales each clip by one gain that brings its first view into the brightness band "
                         "the network was trained on, as a learned run does; off: as the source delivers them")
     o.add_argument("--raw-weights", action="store_true")

@@ -98,16 +98,13 @@ def backend_config(window: int = 8, zero_motion: bool = True):
                           zero_motion=ZeroMotionConfig(enabled=zero_motion, sustained_s=DENSE_SUSTAINED_S))
 
 
-BRIGHTNESS_MODES = ("auto", "off")
-
-
 def frontend_config(iterations: int = 4, global_iterations: int = 0, keyframe_flow: float | None = None,
                     brightness: str = "auto", train_config: dict | None = None):
     """The learned frontend's settings of a run (sequential and processes alike); ``keyframe_flow`` None keeps
     the frontend's own motion-filter threshold; ``brightness`` auto brings the run's first frame into the
     brightness band the network (``train_config``: its checkpoint's) was trained on, off leaves the images
     as they are (:mod:`frontend.brightness`)."""
-    from frontend.brightness import trained_brightness_band
+    from frontend.brightness import BRIGHTNESS_MODES, trained_brightness_band
     from frontend.dvi_frontend import DviFrontendConfig
 
     if brightness not in BRIGHTNESS_MODES:

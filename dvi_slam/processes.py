@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from dvi_common.errors import DataError
+from frontend.brightness import BRIGHTNESS_MODES
 
 from .resolution import parse_resolution_or_native
 
@@ -170,7 +171,7 @@ def main_frontend(argv=None) -> int:
                        help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
         p.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
                        help="dvi: motion-filter threshold in 1/8-grid pixels (default: the frontend's)")
-        p.add_argument("--brightness", choices=["auto", "off"], default="auto",
+        p.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
                        help="dvi: auto scales the run's images by one gain that brings the first frame into "
                             "the network's trained brightness band; off: as delivered")
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+BRIGHTNESS_MODES = ("auto", "off")
+"""auto: bring a sequence into the network's trained band (one gain, :func:`brightness_gain`); off: as recorded."""
 RENDERED_BRIGHTNESS_BAND = (0.16, 0.37)
 """Mean brightness (grey / 255) of the generator's standard training clips, 5th to 95th percentile (100
 clips at 320x192, seeds 0-99: median 0.258, 0.161-0.370; tests/test_brightness.py checks the generator

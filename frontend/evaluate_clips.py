@@ -14,7 +14,7 @@ import torch
 
 from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 
-from .brightness import RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
+from .brightness import BRIGHTNESS_MODES, RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
 from .clip_solver import run_clip
 from .dba import FM_BASIN_PX, DbaSettings
 from .net.model import ENCODER_STRIDE
@@ -47,8 +47,8 @@ class ClipEvalSettings:
     @property
     def gain_band(self) -> tuple[float, float] | None:
         """The band dataset clips are brought into, or None (``brightness`` off)."""
-        if self.brightness not in ("auto", "off"):
-            raise ValueError(f"brightness must be auto or off, got {self.brightness!r}")
+        if self.brightness not in BRIGHTNESS_MODES:
+            raise ValueError(f"brightness must be one of {BRIGHTNESS_MODES}, got {self.brightness!r}")
         return self.brightness_band if self.brightness == "auto" else None  # None also for a data-trained net
 
     @property

@@ -243,13 +243,15 @@ def rotation_clips(source: str, n_clips: int, width: int, height: int, seed: int
         motions = [None] * len(sources)
     else:
         src, sources, motions = recorded_sources(source, n_clips, n_frames, frame_step, single_frame)
+    # one gain per sequence, from its first image: each rendered world is one, a recording is one
+    firsts = [images[0] for images in sources] if source == "synthetic" else sources[0][:1]
+    gains = [brightness_gain(float(im.mean()) / 255.0, gain_band) for im in firsts]
+    gains = gains if source == "synthetic" else gains * len(sources)
     clips = []
     for k, images in enumerate(sources):
         rng = np.random.default_rng([seed, k])
         target = float(rng.uniform(lo, hi)) * GRID_STRIDE
         rc = rotation_clip(images, src, rng, width, height, target, hfov_deg, n_fixed, edge_radius)
-        first = sources[0 if source != "synthetic" else k][0]  # the sequence's first image
-        gain = brightness_gain(float(first.mean()) / 255.0, gain_band)
-        rc.tensors.images = rc.tensors.images.new_tensor(apply_gain(rc.tensors.images.numpy(), gain))
+        rc.tensors.images = rc.tensors.images.new_tensor(apply_gain(rc.tensors.images.numpy(), gains[k]))
         clips.append(rc)
     return clips, motions
