@@ -17,7 +17,7 @@ from pathlib import Path
 from dvi_common.errors import DataError
 from frontend.brightness import BRIGHTNESS_MODES
 
-from .processes import INFERENCE_PRECISIONS, nonnegative_float
+from .learned_options import add_learned_run_options
 from .resolution import parse_resolution
 
 EXIT_BAD_INPUT = 2
@@ -486,24 +486,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("dataset")
     r.add_argument("--system", choices=["classic", "dvi"], default="classic",
                    help="classic (KLT + smart factors) or dvi (learned frontend + dense GTSAM factors)")
-    r.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
-    r.add_argument("--onnx", default=None, help="dvi: run the network on onnxruntime from this export folder "
-                                                "(dvi-slam export-onnx; --weights still gives its config)")
-    r.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
-                   help="dvi: the network's layers in float32 (default) or under bfloat16 autocast (bf16, as the "
-                        "shipped weights were trained; auto: bf16 where the CPU has native kernels)")
-    r.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
-    r.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
-                   help="dvi: motion-filter threshold, the mean flow to the last keyframe in 1/8-grid pixels "
-                        "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
-    r.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
-                   help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame, "
-                        "that brings its mean brightness into the band the network was trained on (our "
-                        "renders: 0.16-0.37 of full scale; real cameras are often brighter); off: as delivered")
-    r.add_argument("--global-iterations", type=int, default=0,
-                   help="dvi: after the run, this many iterations of the global (VI-SLAM) phase over every keyframe "
-                        "(temporal + spatial edges, batch LM); writes global.tum. Its edges start from fresh GRU "
-                        "states: 6 or more (2 left the keyframes worse than the window, see the README)")
+    add_learned_run_options(r)
     r.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu"], default=None,
                    help="classic: stereo-imu (default) | mono-imu; dvi: mono-imu (default) | stereo-imu | stereo | "
                         "mono | rgbd | rgbd-imu")
@@ -527,17 +510,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, default=30.0)
     d.add_argument("--motion", choices=["slow", "fast"], default="slow")
     d.add_argument("--system", choices=["classic", "dvi"], default="classic")
-    d.add_argument("--weights", default=None,
-                   help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320h/last.pt)")
     d.add_argument("--sensors", choices=["stereo-imu", "mono-imu", "stereo", "mono"], default=None,
                    help="default: stereo-imu (classic), mono-imu (dvi)")
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     d.add_argument("--resolution", type=parse_resolution, default=None,
                    help="dvi: WxH the network runs at (default: twice its training size)")
-    d.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
-                   help="dvi: the network's layers in float32 or under bfloat16 autocast (see run --precision)")
-    d.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
-                   help="dvi: motion-filter threshold in 1/8-grid pixels (see run --keyframe-flow)")
+    add_learned_run_options(d, ("weights", "precision", "keyframe_flow"),
+                            weights_help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320h/last.pt)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

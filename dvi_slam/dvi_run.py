@@ -16,7 +16,7 @@ import numpy as np
 from dvi_common.errors import DataError
 from dvi_common.trajectory_io import TumWriter, write_tum
 
-from .processes import INFERENCE_PRECISIONS
+from .learned_options import INFERENCE_PRECISIONS
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +27,7 @@ FIRST_YAW_SIGMA = 1e-4  # rad: the heading is a gauge (yaw 0 by definition), so 
 
 def resolve_precision(precision: str, onnx_dir: str | None = None) -> str:
     """The precision a run's network really uses, ``fp32`` or ``bf16``, from ``--precision``
-    (:data:`dvi_slam.processes.INFERENCE_PRECISIONS`): ``auto`` is bf16 where the CPU has native kernels, and
+    (:data:`dvi_slam.learned_options.INFERENCE_PRECISIONS`): ``auto`` is bf16 where the CPU has native kernels, and
     fp32 under onnxruntime (float32 only), which refuses an explicit ``bf16``."""
     import torch
 

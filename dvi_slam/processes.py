@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 from dvi_common.errors import DataError
-from frontend.brightness import BRIGHTNESS_MODES
 
+from .learned_options import add_learned_run_options
 from .resolution import parse_resolution_or_native
 
 SENSORS = ("stereo-imu", "mono-imu", "stereo", "mono", "rgbd", "rgbd-imu")
@@ -27,23 +27,9 @@ DVI_SENSORS = SENSORS
 SYSTEMS = ("classic", "dvi")
 DEFAULT_RESOLUTION = (376, 240)  # the classic frontend's pixel thresholds are tuned for this size
 PROCESS_REPORT = "process_{}.json"
-INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
-"""``--precision`` of the learned frontend: the network's layers in float32, under bfloat16 autocast, or bf16
-where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_network`."""
 # zenoh's own warnings (a transport closed, a message it could not send) reach stderr; RUST_LOG overrides. The
 # orchestrator's "scouting delay elapsed" at start-up (peers not listening yet, retried) is left out.
 ZENOH_LOG_LEVEL = "warn,zenoh::net::runtime::orchestrator=error"
-
-
-def nonnegative_float(s: str) -> float:
-    """A finite number >= 0: an argparse ``type`` (usage error otherwise), e.g. ``--keyframe-flow``."""
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number (got {s!r})") from None
-    if not (v >= 0 and v != float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0 (got {s})")
-    return v
 
 
 def common_parser(prog: str) -> argparse.ArgumentParser:
@@ -159,22 +145,13 @@ def main_player(argv=None) -> int:
     return _main("player", argv, build, run)
 
 
-def main_frontend(argv=None) -> int:
-    def build(p):
-        p.add_argument("--system", choices=SYSTEMS, default="classic")
-        p.add_argument("--weights", default=None, help="dvi: network checkpoint (default: untrained)")
-        p.add_argument("--iterations", type=int, default=4, help="dvi: network + backend iterations per keyframe")
-        p.add_argument("--onnx", default=None, help="dvi: onnxruntime export folder (dvi-slam export-onnx)")
-        p.add_argument("--precision", choices=INFERENCE_PRECISIONS, default="fp32",
-                       help="dvi: the network's layers in float32 or under bfloat16 autocast")
-        p.add_argument("--global-iterations", type=int, default=0,
-                       help="dvi: iterations of the global (VI-SLAM) phase after the run (0: VIO only)")
-        p.add_argument("--keyframe-flow", type=nonnegative_float, default=None,
-                       help="dvi: motion-filter threshold in 1/8-grid pixels (default: the frontend's)")
-        p.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
-                       help="dvi: auto scales the run's images by one gain that brings the first frame into "
-                            "the network's trained brightness band; off: as delivered")
+def add_frontend_options(p: argparse.ArgumentParser) -> None:
+    """The ``dvi-frontend`` process's own options on top of :func:`common_parser`'s."""
+    p.add_argument("--system", choices=SYSTEMS, default="classic")
+    add_learned_run_options(p)
 
+
+def main_frontend(argv=None) -> int:
     def run(args, seq, transport):
         if args.system == "dvi":
             from frontend.dvi_node import run_dvi_frontend
@@ -194,7 +171,7 @@ def main_frontend(argv=None) -> int:
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
         return {"frames": run_classic_frontend(transport, cams, idle_timeout_s=args.idle_timeout)}
 
-    return _main("frontend", argv, build, run)
+    return _main("frontend", argv, add_frontend_options, run)
 
 
 def main_backend(argv=None) -> int:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
-from dvi_slam.processes import nonnegative_float
+from dvi_slam.learned_options import nonnegative_float
 
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 

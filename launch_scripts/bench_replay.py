@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
-from dvi_slam.processes import nonnegative_float
+from dvi_slam.learned_options import nonnegative_float
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT_RECORDING = SHARED / "euroc_MH_03_imu_gt"

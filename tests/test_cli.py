@@ -127,3 +127,34 @@ def test_resolution_parsing_native_and_stride_check():
     assert p.parse_args(["seq", "--resolution", "native"]).resolution is None
     with pytest.raises(SystemExit):
         p.parse_args(["seq", "--resolution", "big"])
+
+
+def _options(parser) -> dict:
+    """``{dest: (default, choices, type)}`` of a parser's optional arguments."""
+    return {a.dest: (a.default, a.choices, a.type) for a in parser._actions if a.option_strings}
+
+
+def test_learned_run_options_are_the_same_for_run_demo_and_the_frontend_process():
+    """``dvi-slam run``, ``dvi-slam demo`` and ``dvi-frontend`` take the learned-run options from one
+    declaration: same defaults, choices and types, and a bad value is refused by each."""
+    import argparse
+
+    from dvi_slam.cli import build_parser
+    from dvi_slam.learned_options import LEARNED_RUN_OPTIONS, add_learned_run_options
+    from dvi_slam.processes import add_frontend_options, common_parser
+
+    subparsers = build_parser()._subparsers._group_actions[0].choices
+    run, demo = _options(subparsers["run"]), _options(subparsers["demo"])
+    frontend_parser = common_parser("dvi-frontend")
+    add_frontend_options(frontend_parser)
+    frontend = _options(frontend_parser)
+    for name in LEARNED_RUN_OPTIONS:
+        assert run[name] == frontend[name], name
+    for name in ("weights", "precision", "keyframe_flow"):
+        assert demo[name] == run[name], name
+    assert run["brightness"][:2] == ("auto", ("auto", "off"))
+    for bad in (["--keyframe-flow", "-1"], ["--precision", "fp16"], ["--brightness", "on"]):
+        with pytest.raises(SystemExit):
+            frontend_parser.parse_args(["seq", *bad])
+    with pytest.raises(ValueError, match="unknown learned-run option"):
+        add_learned_run_options(argparse.ArgumentParser(), ("weight",))
