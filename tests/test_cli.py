@@ -136,7 +136,7 @@ def _options(parser) -> dict:
 
 def test_learned_run_options_are_the_same_for_run_demo_and_the_frontend_process():
     """``dvi-slam run``, ``dvi-slam demo`` and ``dvi-frontend`` take the learned-run options from one
-    declaration: same defaults, choices and types, and a bad value is refused by each."""
+    declaration: same defaults, choices and types, and bad values are usage errors."""
     import argparse
 
     from dvi_slam.cli import build_parser
@@ -153,8 +153,14 @@ def test_learned_run_options_are_the_same_for_run_demo_and_the_frontend_process(
     for name in ("weights", "precision", "keyframe_flow"):
         assert demo[name] == run[name], name
     assert run["brightness"][:2] == ("auto", ("auto", "off"))
+    top = build_parser()
     for bad in (["--keyframe-flow", "-1"], ["--precision", "fp16"], ["--brightness", "on"]):
         with pytest.raises(SystemExit):
             frontend_parser.parse_args(["seq", *bad])
+        with pytest.raises(SystemExit):
+            top.parse_args(["run", "seq", "--out", "o", *bad])
+    with pytest.raises(SystemExit):
+        top.parse_args(["demo", "--precision", "fp16"])
+    assert top.parse_args(["run", "seq", "--out", "o", "--keyframe-flow", "2"]).keyframe_flow == 2.0
     with pytest.raises(ValueError, match="unknown learned-run option"):
         add_learned_run_options(argparse.ArgumentParser(), ("weight",))
