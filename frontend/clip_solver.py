@@ -160,7 +160,9 @@ def fm_scale_for(mode: str, it: int, iters: int, base: float) -> float:
 @dataclass
 class IterationState:
     """What one iteration produced. G (N,4,4) camera-from-world, disps (N,h,w), coords (E,h,w,2) induced
-    by (G, disps), target (E,h,w,2), w_r (E,h,w,2), w_f (E,h,w), w_u (E,)."""
+    by (G, disps), target (E,h,w,2), w_r (E,h,w,2), w_f (E,h,w), w_u (E,); fm_scale: the feature-metric
+    factor's scale of this iteration; coords_start (E,h,w,2) / valid_start (E,h,w): the projection the
+    iteration's first solver step linearised at (where :func:`frontend.dba.fm_gate` was evaluated)."""
 
     G: torch.Tensor
     disps: torch.Tensor
@@ -171,6 +173,8 @@ class IterationState:
     w_f: torch.Tensor
     w_u: torch.Tensor
     fm_scale: float
+    coords_start: torch.Tensor
+    valid_start: torch.Tensor
 
 
 def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: torch.Tensor,
@@ -238,7 +242,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
                 after, _ = projective_transform(Gk, dk, intr, ii, jj)
                 target = target + (after - before)
             G, disps = Gk, dk
-        coords1, _ = projective_transform(G.detach(), disps.detach(), intr, ii, jj)
+        coords1, valid1 = projective_transform(G.detach(), disps.detach(), intr, ii, jj)
         corr = corr_fn(coords1)
         motion = motion_input(coords0, coords1, None if target is None else target.detach())
         net, delta, w_r, w_f, w_u = in_precision(net_dtype, images.dtype, model.update, net, inp, corr, motion,
@@ -266,7 +270,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
                 G, disps = dba_step(G, disps, intr, ii, jj, n_fixed, target, weight,
                                     maps if scale > 0 else None, fweight if scale > 0 else None, s)
         coords, valid = projective_transform(G, disps, intr, ii, jj)
-        out.append(IterationState(G, disps, coords, valid, target, weight, w_f[:, 0], w_u, scale))
+        out.append(IterationState(G, disps, coords, valid, target, weight, w_f[:, 0], w_u, scale, coords1, valid1))
     return ClipResult(out, enc.app)
 
 

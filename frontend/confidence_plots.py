@@ -10,17 +10,27 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .clip_solver import ClipResult
+from .dba import FM_BASIN_PX, fm_gate
+
+SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated")
 
 
-def confidence_summary(res: ClipResult) -> dict:
-    """Mean re-projection / feature-metric confidence (over valid points and edges) per iteration."""
-    wr, wf = [], []
+def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
+    """Mean confidences (over valid points and edges) per iteration.
+
+    ``mean_w_r`` and ``mean_w_f`` are the network's outputs. ``mean_w_f_gated`` is the feature-metric weight
+    the solver applied at the iteration's first step: w^f times the basin gate (:func:`frontend.dba.fm_gate`
+    at ``gate_px``, evaluated where that step linearised; 0 turns the gate off, as in ``DbaSettings``) times
+    the iteration's feature-metric scale (0 while the factor is off)."""
+    wr, wf, wg = [], [], []
     for st in res.states:
         v = st.valid
         n = float(v.sum().clamp_min(1.0))
+        gate = fm_gate(st.target, st.coords_start, st.valid_start, gate_px) if gate_px > 0 else 1.0
         wr.append(float((st.w_r.mean(-1) * v).sum()) / n)
         wf.append(float((st.w_f * v).sum()) / n)
-    return {"iteration": list(range(1, len(wr) + 1)), "mean_w_r": wr, "mean_w_f": wf}
+        wg.append(float((st.w_f * gate * v).sum()) * st.fm_scale / n)
+    return {"iteration": list(range(1, len(wr) + 1)), "mean_w_r": wr, "mean_w_f": wf, "mean_w_f_gated": wg}
 
 
 def mean_confidence_summary(summaries: list[dict]) -> dict:
@@ -31,7 +41,7 @@ def mean_confidence_summary(summaries: list[dict]) -> dict:
     if any(x["iteration"] != iters for x in summaries):
         raise ValueError("confidence summaries with different iteration counts")
     return {"iteration": iters,
-            **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in ("mean_w_r", "mean_w_f")}}
+            **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in SUMMARY_CURVES}}
 
 
 def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | Path, edge: int = 0,
@@ -62,6 +72,7 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(summ["iteration"], summ["mean_w_r"], "o-", label="re-projection w^r")
     ax.plot(summ["iteration"], summ["mean_w_f"], "s-", label="feature-metric w^f")
+    ax.plot(summ["iteration"], summ["mean_w_f_gated"], "s--", label="w^f as the solver applied it (gated)")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean confidence")
     ax.legend()

@@ -13,7 +13,7 @@ from frontend.clip_solver import clip_edges, fm_scale_for, run_clip
 from frontend.net.config import TINY_NET as TINY
 from frontend.net.corr import CorrPyramid, window_lookup
 from frontend.net.model import DVINet
-from frontend.train.data import make_clip_tensors, synthetic_clip
+from frontend.train.data import synthetic_clip
 from frontend.train.losses import clip_loss
 from frontend.train.trainer import TrainConfig, Trainer
 
@@ -317,6 +317,7 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     assert summ["clips"] == 2 and summ["split"] == "held-out"
     assert summ["iteration"] == [1, 2, 3]
     assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
+    assert all(0.0 <= g <= f for g, f in zip(summ["mean_w_f_gated"], summ["mean_w_f"]))
     for name in ("maps.png", "curve.png"):
         with Image.open(tmp_path / "conf" / name) as im:
             assert im.size[0] > 100
@@ -325,15 +326,45 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
 def test_mean_confidence_summary_averages_per_iteration():
     from frontend.confidence_plots import mean_confidence_summary
 
-    a = {"iteration": [1, 2], "mean_w_r": [0.2, 0.4], "mean_w_f": [0.6, 0.0]}
-    b = {"iteration": [1, 2], "mean_w_r": [0.4, 0.0], "mean_w_f": [0.2, 0.2]}
+    a = {"iteration": [1, 2], "mean_w_r": [0.2, 0.4], "mean_w_f": [0.6, 0.0], "mean_w_f_gated": [0.0, 0.0]}
+    b = {"iteration": [1, 2], "mean_w_r": [0.4, 0.0], "mean_w_f": [0.2, 0.2], "mean_w_f_gated": [0.0, 0.1]}
     m = mean_confidence_summary([a, b])
     assert m["iteration"] == [1, 2]
     assert np.allclose(m["mean_w_r"], [0.3, 0.2]) and np.allclose(m["mean_w_f"], [0.4, 0.1])
+    assert np.allclose(m["mean_w_f_gated"], [0.0, 0.05])
     with pytest.raises(ValueError, match="iteration counts"):
         mean_confidence_summary([a, {**b, "iteration": [1, 2, 3]}])
     with pytest.raises(ValueError, match="no confidence"):
         mean_confidence_summary([])
+
+
+def test_gated_feature_metric_confidence_follows_the_basin_gate():
+    """The gated curve is w^f where the flow sits inside the features' basin, 0 outside it, and scaled by the
+    iteration's feature-metric scale; it is evaluated at the projection the iteration started from."""
+    from frontend.clip_solver import ClipResult, IterationState
+    from frontend.confidence_plots import confidence_summary
+    from frontend.dba import FM_BASIN_PX, GRID_STRIDE
+
+    E, h, w = 2, 3, 4
+    start = torch.zeros(E, h, w, 2)
+    ones = torch.ones(E, h, w)
+
+    def state(offset_px: float, scale: float) -> IterationState:
+        # the target sits offset_px (full resolution) from where the iteration's first step linearised
+        target = start + offset_px / GRID_STRIDE
+        return IterationState(G=torch.eye(4).expand(3, 4, 4), disps=torch.ones(3, h, w), coords=target,
+                              valid=ones, target=target, w_r=torch.full((E, h, w, 2), 0.5),
+                              w_f=torch.full((E, h, w), 0.8), w_u=torch.ones(E), fm_scale=scale,
+                              coords_start=start, valid_start=ones)
+
+    res = ClipResult([state(2.0 * FM_BASIN_PX, 1.0), state(0.0, 1.0), state(0.0, 0.5), state(0.0, 0.0)], None)
+    summ = confidence_summary(res)
+    assert np.allclose(summ["mean_w_f"], [0.8] * 4) and np.allclose(summ["mean_w_r"], [0.5] * 4)
+    assert np.allclose(summ["mean_w_f_gated"], [0.0, 0.8, 0.4, 0.0])
+    half = confidence_summary(ClipResult([state(0.5 * FM_BASIN_PX / np.sqrt(2.0), 1.0)], None))
+    # the offset is along both axes, so the misfit is half the basin: the biweight is 0.75^2 per factor
+    assert np.isclose(half["mean_w_f_gated"][0], 0.8 * 0.75 ** 4)
+    assert np.allclose(confidence_summary(res, gate_px=0.0)["mean_w_f_gated"], [0.8, 0.8, 0.4, 0.0])
 
 
 def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
