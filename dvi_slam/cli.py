@@ -281,6 +281,7 @@ def cmd_confidence(args: argparse.Namespace) -> int:
     from frontend.clip_solver import run_clip
     from frontend.confidence_plots import confidence_summary, mean_confidence_summary, write_confidence_report
     from frontend.evaluate_clips import dataset_clips, synthetic_clips
+    from frontend.factor_information import feature_metric_information_share
     from frontend.train.data import HELD_OUT_SEED_START, VALIDATION_SEED_START
 
     if args.clips < 1:
@@ -296,7 +297,9 @@ def cmd_confidence(args: argparse.Namespace) -> int:
                            s.iters, fm_mode="learned")
             if k == 0:  # the maps are of the first clip; the curve is the mean over all of them
                 first = res, clip.images[0, 0].numpy()
-            summaries.append(confidence_summary(res))
+            share = feature_metric_information_share(res, clip.G0, clip.disps0, clip.intr, clip.ii, clip.jj,
+                                                     s.n_fixed)
+            summaries.append({**confidence_summary(res), "fm_information_share": share})
     source = {"dataset": args.dataset, "weights": args.weights, "clips": len(summaries)}
     if args.dataset == "synthetic":
         source.update(split=args.split, first_seed=seed0)

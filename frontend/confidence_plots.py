@@ -12,7 +12,7 @@ from matplotlib.figure import Figure
 from .clip_solver import ClipResult
 from .dba import FM_BASIN_PX, fm_gate
 
-SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated")
+SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated", "fm_information_share")  # averaged where present
 
 
 def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
@@ -34,14 +34,18 @@ def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
 
 
 def mean_confidence_summary(summaries: list[dict]) -> dict:
-    """The per-iteration mean of several clips' :func:`confidence_summary` (all with the same iterations)."""
+    """The per-iteration mean of several clips' :func:`confidence_summary` (all with the same iterations and
+    curves; ``fm_information_share``, from :mod:`frontend.factor_information`, is averaged when all have it)."""
     if not summaries:
         raise ValueError("no confidence summaries to average")
     iters = summaries[0]["iteration"]
     if any(x["iteration"] != iters for x in summaries):
         raise ValueError("confidence summaries with different iteration counts")
-    return {"iteration": iters,
-            **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in SUMMARY_CURVES}}
+    curves = [k for k in SUMMARY_CURVES if k in summaries[0]]
+    if any(k in x for x in summaries for k in set(SUMMARY_CURVES) - set(curves)) or any(
+            k not in x for x in summaries for k in curves):
+        raise ValueError("confidence summaries with different curves")
+    return {"iteration": iters, **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in curves}}
 
 
 def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | Path, edge: int = 0,
@@ -67,15 +71,22 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
     fig.savefig(out / "maps.png", dpi=80)
 
     summ = summary if summary is not None else confidence_summary(res)
-    fig = Figure(figsize=(5, 3.2))
+    share = "fm_information_share" in summ
+    fig = Figure(figsize=(10 if share else 5, 3.2))
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    ax = fig.add_subplot(1, 2 if share else 1, 1)
     ax.plot(summ["iteration"], summ["mean_w_r"], "o-", label="re-projection w^r")
     ax.plot(summ["iteration"], summ["mean_w_f"], "s-", label="feature-metric w^f")
     ax.plot(summ["iteration"], summ["mean_w_f_gated"], "s--", label="w^f as the solver applied it (gated)")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean confidence")
-    ax.legend()
+    ax.legend(fontsize=7)
+    if share:
+        ax = fig.add_subplot(1, 2, 2)
+        ax.plot(summ["iteration"], summ["fm_information_share"], "d-", color="C2")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("feature-metric share of pose information")
     fig.tight_layout()
     fig.savefig(out / "curve.png", dpi=90)
     (out / "summary.json").write_text(json.dumps(summ, indent=2))

@@ -318,6 +318,7 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     assert summ["iteration"] == [1, 2, 3]
     assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
     assert all(0.0 <= g <= f for g, f in zip(summ["mean_w_f_gated"], summ["mean_w_f"]))
+    assert len(summ["fm_information_share"]) == 3 and all(0.0 <= v <= 1.0 for v in summ["fm_information_share"])
     for name in ("maps.png", "curve.png"):
         with Image.open(tmp_path / "conf" / name) as im:
             assert im.size[0] > 100
@@ -334,6 +335,11 @@ def test_mean_confidence_summary_averages_per_iteration():
     assert np.allclose(m["mean_w_f_gated"], [0.0, 0.05])
     with pytest.raises(ValueError, match="iteration counts"):
         mean_confidence_summary([a, {**b, "iteration": [1, 2, 3]}])
+    with pytest.raises(ValueError, match="different curves"):
+        mean_confidence_summary([a, {**b, "fm_information_share": [0.1, 0.2]}])
+    assert "fm_information_share" not in m
+    m = mean_confidence_summary([{**a, "fm_information_share": [0.0, 0.2]}, {**b, "fm_information_share": [0.2, 0.4]}])
+    assert np.allclose(m["fm_information_share"], [0.1, 0.3])
     with pytest.raises(ValueError, match="no confidence"):
         mean_confidence_summary([])
 
