@@ -519,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--resolution", type=parse_resolution, default=None,
                    help="dvi: WxH the network runs at (default: twice its training size)")
     add_learned_run_options(d, ("weights", "precision", "keyframe_flow"),
-                            weights_help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320h/last.pt)")
+                            weights_help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320l/last.pt)")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 

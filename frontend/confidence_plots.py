@@ -86,7 +86,7 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
         ax.plot(summ["iteration"], summ["fm_information_share"], "d-", color="C2")
         ax.set_ylim(0, 1)
         ax.set_xlabel("iteration")
-        ax.set_ylabel("feature-metric share of pose information")
+        ax.set_ylabel("feature-metric share\nof pose information")
     fig.tight_layout()
     fig.savefig(out / "curve.png", dpi=90)
     (out / "summary.json").write_text(json.dumps(summ, indent=2))

@@ -6,7 +6,7 @@ first two poses to ground truth (gauge and scale), visual-inertial rows only the
 scale) and start from the ground-truth first velocity. Writes one JSON with every row and prints a
 Markdown table.
 
-Usage: python launch_scripts/bench_ablation.py --weights checkpoints/stage2_320h/last.pt [--clips 16]
+Usage: python launch_scripts/bench_ablation.py --weights checkpoints/stage2_320l/last.pt [--clips 16]
        [--out logs/ablation.json] [--threads 2] [--rows 1,4,7]
 
 ``--rows`` runs a subset (1-based, in the order above), e.g. after a stage-2 run only the rows whose modules

@@ -7,7 +7,7 @@ The classic system runs at 376x240 (its pixel thresholds are tuned there), the l
 (twice its network's training size); the ground truth and the ATE alignment (SE(3), and Sim(3) for the scale-free error) are the
 same for both.
 
-Usage: python launch_scripts/bench_compare.py --weights checkpoints/stage2_320h/last.pt [--duration 30]
+Usage: python launch_scripts/bench_compare.py --weights checkpoints/stage2_320l/last.pt [--duration 30]
        [--seed 0] [--out logs/compare.json] [--work out/bench_compare] [--processes] [--keyframe-flow PX]
 """
 

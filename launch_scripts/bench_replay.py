@@ -6,7 +6,7 @@ mono + IMU and classic stereo + IMU (iSAM2 and LM windows each) and, unless ``--
 (mono + IMU, LM windows), all in sequential mode. Writes one JSON (default logs/replay.json) with every
 run's metrics and prints a Markdown table.
 
-Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage2_320h/last.pt] [--duration S]
+Usage: python launch_scripts/bench_replay.py [--weights checkpoints/stage2_320l/last.pt] [--duration S]
        [--seed 0] [--no-dvi | --no-classic] [--keep-others] [--out logs/replay.json] [--work out/bench_replay]
        [--keyframe-flow PX]
 """
