@@ -299,7 +299,7 @@ def cmd_confidence(args: argparse.Namespace) -> int:
                 first = res, clip.images[0, 0].numpy()
             share = feature_metric_information_share(res, clip.G0, clip.disps0, clip.intr, clip.ii, clip.jj,
                                                      s.n_fixed)
-            summaries.append({**confidence_summary(res), "fm_information_share": share})
+            summaries.append({**confidence_summary(res), **share})
     source = {"dataset": args.dataset, "weights": args.weights, "clips": len(summaries)}
     if args.dataset == "synthetic":
         source.update(split=args.split, first_seed=seed0)

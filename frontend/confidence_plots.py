@@ -10,32 +10,41 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .clip_solver import ClipResult
-from .dba import FM_BASIN_PX, fm_gate
+from .dba import FM_BASIN_PX, fm_gate, grid_to_full, inside_image
 
-SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated", "fm_information_share")  # averaged where present
+SHARE_CURVES = ("fm_information_share", "fm_information_share_translation", "fm_information_share_rotation")
+# averaged where present (frontend.factor_information)
+SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated") + SHARE_CURVES
 
 
 def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
-    """Mean confidences (over valid points and edges) per iteration.
+    """Mean confidences per iteration.
 
-    ``mean_w_r`` and ``mean_w_f`` are the network's outputs. ``mean_w_f_gated`` is the feature-metric weight
-    the solver applied at the iteration's first step: w^f times the basin gate (:func:`frontend.dba.fm_gate`
-    at ``gate_px``, evaluated where that step linearised; 0 turns the gate off, as in ``DbaSettings``) times
-    the iteration's feature-metric scale (0 while the factor is off)."""
+    ``mean_w_r`` and ``mean_w_f`` are the network's outputs, averaged over the points valid after the
+    iteration. ``mean_w_f_gated`` is the feature-metric weight the solver applied at the iteration's first
+    step (learned mode): w^f times the basin gate (:func:`frontend.dba.fm_gate` at ``gate_px``; 0 turns the
+    gate off, as in ``DbaSettings``) times the iteration's feature-metric scale, on the points valid and
+    inside the image where that step linearised, averaged over the points valid there; 0 when the clip ran
+    without the factor."""
     wr, wf, wg = [], [], []
     for st in res.states:
         v = st.valid
         n = float(v.sum().clamp_min(1.0))
-        gate = fm_gate(st.target, st.coords_start, st.valid_start, gate_px) if gate_px > 0 else 1.0
         wr.append(float((st.w_r.mean(-1) * v).sum()) / n)
         wf.append(float((st.w_f * v).sum()) / n)
-        wg.append(float((st.w_f * gate * v).sum()) * st.fm_scale / n)
+        if res.app is None or st.fm_scale == 0:
+            wg.append(0.0)
+            continue
+        v0 = (st.valid_start > 0).to(st.w_f.dtype)
+        gate = fm_gate(st.target, st.coords_start, st.valid_start, gate_px) if gate_px > 0 else 1.0
+        applied = st.w_f * gate * v0 * inside_image(grid_to_full(st.coords_start), res.app.shape[-2:])
+        wg.append(float(applied.sum()) * st.fm_scale / float(v0.sum().clamp_min(1.0)))
     return {"iteration": list(range(1, len(wr) + 1)), "mean_w_r": wr, "mean_w_f": wf, "mean_w_f_gated": wg}
 
 
 def mean_confidence_summary(summaries: list[dict]) -> dict:
     """The per-iteration mean of several clips' :func:`confidence_summary` (all with the same iterations and
-    curves; ``fm_information_share``, from :mod:`frontend.factor_information`, is averaged when all have it)."""
+    curves; the ``SHARE_CURVES`` of :mod:`frontend.factor_information` are averaged when all have them)."""
     if not summaries:
         raise ValueError("no confidence summaries to average")
     iters = summaries[0]["iteration"]
@@ -71,7 +80,7 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
     fig.savefig(out / "maps.png", dpi=80)
 
     summ = summary if summary is not None else confidence_summary(res)
-    share = "fm_information_share" in summ
+    share = all(k in summ for k in SHARE_CURVES)
     fig = Figure(figsize=(10 if share else 5, 3.2))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 2 if share else 1, 1)
@@ -83,8 +92,10 @@ def write_confidence_report(res: ClipResult, image0: np.ndarray, out_dir: str | 
     ax.legend(fontsize=7)
     if share:
         ax = fig.add_subplot(1, 2, 2)
-        ax.plot(summ["iteration"], summ["fm_information_share"], "d-", color="C2")
+        for key, style, label in zip(SHARE_CURVES, ("d-", "^--", "v:"), ("both blocks", "translation", "rotation")):
+            ax.plot(summ["iteration"], summ[key], style, label=label)
         ax.set_ylim(0, 1)
+        ax.legend(fontsize=7)
         ax.set_xlabel("iteration")
         ax.set_ylabel("feature-metric share\nof pose information")
     fig.tight_layout()

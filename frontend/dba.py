@@ -138,6 +138,14 @@ def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
     return AppearanceMaps(torch.cat([feats, gx, gy], 1))
 
 
+def inside_image(coords_full: torch.Tensor, shape_full) -> torch.Tensor:
+    """1 where full-resolution coordinates (...,2) lie inside an image of ``shape_full`` (H, W), else 0, in
+    the coordinates' dtype (the feature-metric rows' support)."""
+    H, W = shape_full
+    x, y = coords_full[..., 0], coords_full[..., 1]
+    return ((x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)).to(coords_full.dtype)
+
+
 def basin_weight(m: torch.Tensor, basin_px: float) -> torch.Tensor:
     """Tukey's biweight ``(1 - (m / basin)^2)^2`` of misfits ``m`` (full-resolution px), 0 from ``basin`` on."""
     return (1.0 - (m / basin_px) ** 2).clamp(min=0.0) ** 2
@@ -203,9 +211,7 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
         fj = at_j[..., :C]
         grad = torch.stack([at_j[..., C:2 * C], at_j[..., 2 * C:]], -1)  # (E,h,w,C,2)
         grad = grad * GRID_STRIDE  # d(full coords)/d(grid coords)
-        H_full, W_full = maps.stacked.shape[-2:]
-        inside = ((cf[..., 0] >= 0) & (cf[..., 0] <= W_full - 1) & (cf[..., 1] >= 0)
-                  & (cf[..., 1] <= H_full - 1)).to(coords.dtype)
+        inside = inside_image(cf, maps.stacked.shape[-2:])
         res = fi - fj
         wf = s.fm_scale * fweight * valid * inside
         if s.fm_gate_px > 0 and target is not None:

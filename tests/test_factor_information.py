@@ -38,9 +38,9 @@ def _problem(seed=0):
     return G, disps, intr, ii, jj, target, weight, appearance_maps(feats), fweight
 
 
-def _dense_reduced_trace(G, disps, intr, ii, jj, target, weight, maps, fweight, s, keep_rows):
+def _dense_reduced_diagonal(G, disps, intr, ii, jj, target, weight, maps, fweight, s, keep_rows):
     """The same quantity built densely: one Jacobian over (free poses, all inverse depths), then the Schur
-    complement by a dense solve; rows outside ``keep_rows`` dropped."""
+    complement by a dense solve; rows outside ``keep_rows`` dropped. Returns its diagonal (nf,6)."""
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, maps, fweight, s)
     E, P, K = Wt.shape
     nf = N - N_FIXED
@@ -59,40 +59,62 @@ def _dense_reduced_trace(G, disps, intr, ii, jj, target, weight, maps, fweight, 
     Hd = Jr.T @ (w[:, None] * Jr)
     Hd[6 * nf:, 6 * nf:] += s.eta * torch.eye(N * P)
     A, B, C = Hd[:6 * nf, :6 * nf], Hd[:6 * nf, 6 * nf:], Hd[6 * nf:, 6 * nf:]
-    return float(torch.trace(A - B @ torch.linalg.solve(C, B.T)))
+    return torch.diagonal(A - B @ torch.linalg.solve(C, B.T)).reshape(nf, 6)
 
 
 def test_pose_information_traces_match_a_dense_schur_complement():
     G, disps, intr, ii, jj, target, weight, maps, fweight = _problem()
     s = DbaSettings()
-    t_r, t_f = pose_information_traces(G, disps, intr, ii, jj, N_FIXED, target, weight, maps, fweight, s)
+    i_r, i_f = pose_information_traces(G, disps, intr, ii, jj, N_FIXED, target, weight, maps, fweight, s)
     K = REPROJECTION_ROWS + maps.channels
-    d_r = _dense_reduced_trace(G, disps, intr, ii, jj, target, weight, maps, fweight, s, slice(0, REPROJECTION_ROWS))
-    d_f = _dense_reduced_trace(G, disps, intr, ii, jj, target, weight, maps, fweight, s, slice(REPROJECTION_ROWS, K))
-    assert t_r > 0 and t_f > 0
-    assert t_r == pytest.approx(d_r, rel=1e-9) and t_f == pytest.approx(d_f, rel=1e-9)
-    # the feature-metric trace follows its scale and is zero when the factor is off
-    t_r2, t_f2 = pose_information_traces(G, disps, intr, ii, jj, N_FIXED, target, weight, maps, fweight,
-                                         replace(s, fm_scale=0.0))
-    assert t_r2 == pytest.approx(t_r) and t_f2 == 0.0
+    for info, rows in ((i_r, slice(0, REPROJECTION_ROWS)), (i_f, slice(REPROJECTION_ROWS, K))):
+        d = _dense_reduced_diagonal(G, disps, intr, ii, jj, target, weight, maps, fweight, s, rows)
+        assert info.translation == pytest.approx(float(d[:, :3].sum()), rel=1e-9)
+        assert info.rotation == pytest.approx(float(d[:, 3:].sum()), rel=1e-9)
+        assert info.translation > 0 and info.rotation > 0
+        assert info.total == pytest.approx(info.translation + info.rotation)
+    # the feature-metric information follows its scale and is zero when the factor is off
+    j_r, j_f = pose_information_traces(G, disps, intr, ii, jj, N_FIXED, target, weight, maps, fweight,
+                                       replace(s, fm_scale=0.0))
+    assert j_r.total == pytest.approx(i_r.total) and j_f.total == 0.0
+    with pytest.raises(ValueError, match="re-projection term"):
+        pose_information_traces(G, disps, intr, ii, jj, N_FIXED, None, None, maps, fweight, s)
+
+
+def _intr_full(intr):
+    return torch.stack([intr[0] * GRID_STRIDE, intr[1] * GRID_STRIDE, (intr[2] + 0.5) * GRID_STRIDE - 0.5,
+                        (intr[3] + 0.5) * GRID_STRIDE - 0.5])
 
 
 def test_feature_metric_share_per_iteration_uses_the_iteration_start_and_its_scale():
-    G, disps, intr, ii, jj, target, weight, maps, fweight = _problem(1)
-    intr_full = torch.stack([intr[0] * GRID_STRIDE, intr[1] * GRID_STRIDE, (intr[2] + 0.5) * GRID_STRIDE - 0.5,
-                             (intr[3] + 0.5) * GRID_STRIDE - 0.5])
-    coords, valid = projective_transform(G, disps, intr, ii, jj)
+    G0, disps0, intr, ii, jj, target, weight, maps, fweight = _problem(1)
     app = maps.stacked[:, :maps.channels]
-
-    def state(scale):
-        return IterationState(G, disps, coords, valid, target, weight, fweight, torch.ones(len(ii)), scale,
-                              coords, valid)
-
-    res = ClipResult([state(1.0), state(0.0), state(1.0)], app)
-    shares = feature_metric_information_share(res, G, disps, intr_full, ii, jj, N_FIXED)
-    t_r, t_f = pose_information_traces(G, disps, intr, ii, jj, N_FIXED, target, weight, maps, fweight,
-                                       DbaSettings())
-    assert shares[0] == pytest.approx(t_f / (t_r + t_f)) and shares[2] == pytest.approx(shares[0])
-    assert shares[1] == 0.0 and 0.0 < shares[0] < 1.0
+    g = torch.Generator().manual_seed(7)
+    # three iterations ending at different states; iteration k must be evaluated where k-1 ended
+    ends = []
+    for k in range(3):
+        xi = torch.cat([0.02 * torch.randn(N, 3, generator=g), 0.02 * torch.randn(N, 3, generator=g)], -1)
+        xi[:N_FIXED] = 0
+        ends.append((lie.se3_exp(xi) @ G0, disps0 * (1.0 + 0.2 * (k + 1))))
+    scales = (1.0, 0.0, 1.0)
+    states = []
+    for (G, d), scale in zip(ends, scales):
+        coords, valid = projective_transform(G, d, intr, ii, jj)
+        states.append(IterationState(G, d, coords, valid, target, weight, fweight, torch.ones(len(ii)), scale,
+                                     coords, valid))
+    shares = feature_metric_information_share(ClipResult(states, app), G0, disps0, _intr_full(intr), ii, jj,
+                                              N_FIXED)
+    starts = [(G0, disps0)] + ends[:-1]
+    for k, ((G, d), scale) in enumerate(zip(starts, scales)):
+        i_r, i_f = pose_information_traces(G, d, intr, ii, jj, N_FIXED, target, weight, maps, fweight,
+                                           replace(DbaSettings(), fm_scale=scale))
+        assert shares["fm_information_share"][k] == pytest.approx(i_f.total / (i_r.total + i_f.total) if scale else 0.0)
+        assert shares["fm_information_share_rotation"][k] == pytest.approx(
+            i_f.rotation / (i_r.rotation + i_f.rotation) if scale else 0.0)
+        assert shares["fm_information_share_translation"][k] == pytest.approx(
+            i_f.translation / (i_r.translation + i_f.translation) if scale else 0.0)
+    assert shares["fm_information_share"][1] == 0.0
+    assert 0.0 < shares["fm_information_share"][0] < 1.0 and shares["fm_information_share"][0] != pytest.approx(
+        shares["fm_information_share"][2])
     with pytest.raises(ValueError, match="without the feature-metric factor"):
-        feature_metric_information_share(ClipResult(res.states, None), G, disps, intr_full, ii, jj, N_FIXED)
+        feature_metric_information_share(ClipResult(states, None), G0, disps0, _intr_full(intr), ii, jj, N_FIXED)

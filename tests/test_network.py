@@ -318,7 +318,8 @@ def test_confidence_command_writes_maps_curve_and_summary(tmp_path):
     assert summ["iteration"] == [1, 2, 3]
     assert all(0.0 < v < 1.0 for v in summ["mean_w_r"] + summ["mean_w_f"])
     assert all(0.0 <= g <= f for g, f in zip(summ["mean_w_f_gated"], summ["mean_w_f"]))
-    assert len(summ["fm_information_share"]) == 3 and all(0.0 <= v <= 1.0 for v in summ["fm_information_share"])
+    for key in ("fm_information_share", "fm_information_share_translation", "fm_information_share_rotation"):
+        assert len(summ[key]) == 3 and all(0.0 <= v <= 1.0 for v in summ[key])
     for name in ("maps.png", "curve.png"):
         with Image.open(tmp_path / "conf" / name) as im:
             assert im.size[0] > 100
@@ -346,31 +347,48 @@ def test_mean_confidence_summary_averages_per_iteration():
 
 def test_gated_feature_metric_confidence_follows_the_basin_gate():
     """The gated curve is w^f where the flow sits inside the features' basin, 0 outside it, and scaled by the
-    iteration's feature-metric scale; it is evaluated at the projection the iteration started from."""
+    iteration's feature-metric scale; it is evaluated at the projection the iteration started from, on the
+    points valid and inside the image there, as the solver's feature-metric rows are."""
     from frontend.clip_solver import ClipResult, IterationState
     from frontend.confidence_plots import confidence_summary
     from frontend.dba import FM_BASIN_PX, GRID_STRIDE
 
     E, h, w = 2, 3, 4
-    start = torch.zeros(E, h, w, 2)
+    start = torch.stack(torch.meshgrid(torch.arange(w, dtype=torch.float32), torch.arange(h, dtype=torch.float32),
+                                       indexing="xy"), -1).expand(E, h, w, 2)  # every point inside the image
     ones = torch.ones(E, h, w)
+    app = torch.zeros(3, 2, GRID_STRIDE * h, GRID_STRIDE * w)
 
-    def state(offset_px: float, scale: float) -> IterationState:
+    def state(offset_px: float, scale: float, coords_start=start, valid_start=ones) -> IterationState:
         # the target sits offset_px (full resolution) from where the iteration's first step linearised
-        target = start + offset_px / GRID_STRIDE
+        target = coords_start + offset_px / GRID_STRIDE
         return IterationState(G=torch.eye(4).expand(3, 4, 4), disps=torch.ones(3, h, w), coords=target,
                               valid=ones, target=target, w_r=torch.full((E, h, w, 2), 0.5),
                               w_f=torch.full((E, h, w), 0.8), w_u=torch.ones(E), fm_scale=scale,
-                              coords_start=start, valid_start=ones)
+                              coords_start=coords_start, valid_start=valid_start)
 
-    res = ClipResult([state(2.0 * FM_BASIN_PX, 1.0), state(0.0, 1.0), state(0.0, 0.5), state(0.0, 0.0)], None)
+    res = ClipResult([state(2.0 * FM_BASIN_PX, 1.0), state(0.0, 1.0), state(0.0, 0.5), state(0.0, 0.0)], app)
     summ = confidence_summary(res)
     assert np.allclose(summ["mean_w_f"], [0.8] * 4) and np.allclose(summ["mean_w_r"], [0.5] * 4)
     assert np.allclose(summ["mean_w_f_gated"], [0.0, 0.8, 0.4, 0.0])
-    half = confidence_summary(ClipResult([state(0.5 * FM_BASIN_PX / np.sqrt(2.0), 1.0)], None))
+    half = confidence_summary(ClipResult([state(0.5 * FM_BASIN_PX / np.sqrt(2.0), 1.0)], app))
     # the offset is along both axes, so the misfit is half the basin: the biweight is 0.75^2 per factor
     assert np.isclose(half["mean_w_f_gated"][0], 0.8 * 0.75 ** 4)
     assert np.allclose(confidence_summary(res, gate_px=0.0)["mean_w_f_gated"], [0.8, 0.8, 0.4, 0.0])
+    # a point outside the image where the step linearised has no feature-metric row: it counts as 0 there
+    outside = start.clone()
+    outside[0, 0, 0] = torch.tensor([-1.0, 0.0])
+    assert np.isclose(confidence_summary(ClipResult([state(0.0, 1.0, outside)], app))["mean_w_f_gated"][0],
+                      0.8 * (E * h * w - 1) / (E * h * w))
+    # the mean runs over the points valid at the start of the iteration, not at its end
+    valid_start = ones.clone()
+    valid_start[1] = 0.0
+    st = state(0.0, 1.0, valid_start=valid_start)
+    st.w_f[1] = 0.2  # only on the edge invalid at the start
+    one_edge = confidence_summary(ClipResult([st], app))
+    assert np.isclose(one_edge["mean_w_f_gated"][0], 0.8) and np.isclose(one_edge["mean_w_f"][0], 0.5)
+    # no appearance features: the clip ran without the factor
+    assert confidence_summary(ClipResult(res.states, None))["mean_w_f_gated"] == [0.0] * 4
 
 
 def test_eval_clips_validation_split_uses_its_own_seeds(tmp_path):
