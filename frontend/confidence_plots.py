@@ -10,11 +10,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .clip_solver import ClipResult
-from .dba import FM_BASIN_PX, fm_gate, grid_to_full, inside_image
+from .dba import FM_BASIN_PX, DbaSettings, feature_metric_weight
+from .factor_information import SHARE_CURVES
 
-SHARE_CURVES = ("fm_information_share", "fm_information_share_translation", "fm_information_share_rotation")
-# averaged where present (frontend.factor_information)
-SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated") + SHARE_CURVES
+SUMMARY_CURVES = ("mean_w_r", "mean_w_f", "mean_w_f_gated") + SHARE_CURVES  # the shares averaged where present
 
 
 def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
@@ -32,13 +31,12 @@ def confidence_summary(res: ClipResult, gate_px: float = FM_BASIN_PX) -> dict:
         n = float(v.sum().clamp_min(1.0))
         wr.append(float((st.w_r.mean(-1) * v).sum()) / n)
         wf.append(float((st.w_f * v).sum()) / n)
-        if res.app is None or st.fm_scale == 0:
+        if res.app is None:
             wg.append(0.0)
             continue
-        v0 = (st.valid_start > 0).to(st.w_f.dtype)
-        gate = fm_gate(st.target, st.coords_start, st.valid_start, gate_px) if gate_px > 0 else 1.0
-        applied = st.w_f * gate * v0 * inside_image(grid_to_full(st.coords_start), res.app.shape[-2:])
-        wg.append(float(applied.sum()) * st.fm_scale / float(v0.sum().clamp_min(1.0)))
+        applied = feature_metric_weight(st.w_f, st.target, st.coords_start, st.valid_start, res.app.shape[-2:],
+                                        DbaSettings(fm_scale=st.fm_scale, fm_gate_px=gate_px))
+        wg.append(float(applied.sum()) / float(st.valid_start.sum().clamp_min(1.0)))
     return {"iteration": list(range(1, len(wr) + 1)), "mean_w_r": wr, "mean_w_f": wf, "mean_w_f_gated": wg}
 
 
@@ -51,8 +49,7 @@ def mean_confidence_summary(summaries: list[dict]) -> dict:
     if any(x["iteration"] != iters for x in summaries):
         raise ValueError("confidence summaries with different iteration counts")
     curves = [k for k in SUMMARY_CURVES if k in summaries[0]]
-    if any(k in x for x in summaries for k in set(SUMMARY_CURVES) - set(curves)) or any(
-            k not in x for x in summaries for k in curves):
+    if any(x.keys() & set(SUMMARY_CURVES) != set(curves) for x in summaries):
         raise ValueError("confidence summaries with different curves")
     return {"iteration": iters, **{k: np.mean([x[k] for x in summaries], 0).tolist() for k in curves}}
 

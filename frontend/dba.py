@@ -138,14 +138,6 @@ def appearance_maps(feats: torch.Tensor) -> AppearanceMaps:
     return AppearanceMaps(torch.cat([feats, gx, gy], 1))
 
 
-def inside_image(coords_full: torch.Tensor, shape_full) -> torch.Tensor:
-    """1 where full-resolution coordinates (...,2) lie inside an image of ``shape_full`` (H, W), else 0, in
-    the coordinates' dtype (the feature-metric rows' support)."""
-    H, W = shape_full
-    x, y = coords_full[..., 0], coords_full[..., 1]
-    return ((x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)).to(coords_full.dtype)
-
-
 def basin_weight(m: torch.Tensor, basin_px: float) -> torch.Tensor:
     """Tukey's biweight ``(1 - (m / basin)^2)^2`` of misfits ``m`` (full-resolution px), 0 from ``basin`` on."""
     return (1.0 - (m / basin_px) ** 2).clamp(min=0.0) ** 2
@@ -182,6 +174,21 @@ def fm_gate(target: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor, bas
     return basin_weight(m, basin_px) * basin_weight(edge, basin_px)[:, None, None]
 
 
+def feature_metric_weight(fweight: torch.Tensor, target: torch.Tensor | None, coords: torch.Tensor,
+                          valid: torch.Tensor, shape_full, settings: DbaSettings) -> torch.Tensor:
+    """Per-point weight of the feature-metric rows at projection ``coords`` (E,h,w,2) (grid px):
+    ``fm_scale`` x ``fweight`` (E,h,w) x ``valid`` (E,h,w) x inside the full-resolution image of
+    ``shape_full`` (H, W) x the basin gate (:func:`fm_gate` on the misfit to ``target`` (E,h,w,2), when the
+    settings' ``fm_gate_px`` > 0 and there is a target). Returns (E,h,w)."""
+    cf = grid_to_full(coords)
+    H, W = shape_full
+    inside = ((cf[..., 0] >= 0) & (cf[..., 0] <= W - 1) & (cf[..., 1] >= 0) & (cf[..., 1] <= H - 1)).to(coords.dtype)
+    wf = settings.fm_scale * fweight * valid * inside
+    if settings.fm_gate_px > 0 and target is not None:
+        wf = wf * fm_gate(target, coords, valid, settings.fm_gate_px)
+    return wf
+
+
 def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fweight=None,
               settings: DbaSettings | None = None):
     """Stack all residual rows with their Jacobians.
@@ -211,11 +218,8 @@ def linearise(G, disps, intr, ii, jj, target=None, weight=None, feats=None, fwei
         fj = at_j[..., :C]
         grad = torch.stack([at_j[..., C:2 * C], at_j[..., 2 * C:]], -1)  # (E,h,w,C,2)
         grad = grad * GRID_STRIDE  # d(full coords)/d(grid coords)
-        inside = inside_image(cf, maps.stacked.shape[-2:])
         res = fi - fj
-        wf = s.fm_scale * fweight * valid * inside
-        if s.fm_gate_px > 0 and target is not None:
-            wf = wf * fm_gate(target, coords, valid, s.fm_gate_px)
+        wf = feature_metric_weight(fweight, target, coords, valid, maps.stacked.shape[-2:], s)
         rs.append(res)
         Ws.append(wf[..., None].expand(E, h, w, C))
         Jis.append(grad @ Ji), Jjs.append(grad @ Jj)
@@ -273,25 +277,35 @@ def dba_step(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii: torch
     """
     s = settings or DbaSettings()
     N, h, w = disps.shape
-    P = h * w
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, feats, fweight, s)
     prior = None if disp_obs is None else (disps, disp_obs, disp_weight)
     H, v, Eb, C, wv = normal_equations(r, Wt, Ji, Jj, Jz, ii, jj, N, s.eta, prior)
 
     nf = N - n_fixed
-    Hf = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
-    Ef = Eb[n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, N * P)
-    vf = v[n_fixed:].reshape(-1)
-    Cinv = 1.0 / C.reshape(-1)
-    wf = wv.reshape(-1)
-    S = Hf - (Ef * Cinv) @ Ef.T
-    y = vf - Ef @ (Cinv * wf)
+    S, y, depth_step = depth_reduced_system(H, v, Eb, C, wv, n_fixed)
     S = S + s.lm * torch.diag_embed(torch.diagonal(S)) + s.ep * torch.eye(6 * nf, dtype=S.dtype, device=S.device)
     dx = _spd_solve(S, y)
-    dz = Cinv * (wf - Ef.T @ dx)
+    dz = depth_step(dx)
     G_new = torch.cat([G[:n_fixed], lie.retract(G[n_fixed:], dx.reshape(nf, 6))], 0)
     disps_new = (disps + dz.reshape(N, h, w)).clamp_min(MIN_DISP)
     return G_new, disps_new
+
+
+def depth_reduced_system(H: torch.Tensor, v: torch.Tensor, Eb: torch.Tensor, C: torch.Tensor, wv: torch.Tensor,
+                         n_fixed: int):
+    """The free poses' system with the inverse depths eliminated (Schur complement), from
+    :func:`normal_equations`' H (N,N,6,6), v (N,6), Eb (N,N,6,P), C (N,P), wv (N,P); poses ``0 .. n_fixed-1``
+    held fixed. Returns S (6nf,6nf) and y (6nf,) with nf = N - n_fixed, and ``depth_step(dx) -> dz`` (N*P,),
+    the inverse-depth step that goes with a pose step dx (6nf,)."""
+    N = H.shape[0]
+    nf = N - n_fixed
+    Hf = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
+    Ef = Eb[n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, -1)
+    Cinv = 1.0 / C.reshape(-1)
+    wf = wv.reshape(-1)
+    S = Hf - (Ef * Cinv) @ Ef.T
+    y = v[n_fixed:].reshape(-1) - Ef @ (Cinv * wf)
+    return S, y, lambda dx: Cinv * (wf - Ef.T @ dx)
 
 
 def _spd_solve(S: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

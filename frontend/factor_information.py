@@ -17,10 +17,11 @@ from dataclasses import dataclass, replace
 import torch
 
 from .clip_solver import ClipResult, grid_intrinsics
-from .dba import DbaSettings, appearance_maps, linearise, normal_equations
+from .dba import DbaSettings, appearance_maps, depth_reduced_system, linearise, normal_equations
 
 REPROJECTION_ROWS = 2  # linearise stacks the re-projection rows (x, y) first, then one row per feature channel
 TRANSLATION, ROTATION = slice(0, 3), slice(3, 6)  # the se(3) tangent order of frontend.lie_torch
+SHARE_CURVES = ("fm_information_share", "fm_information_share_translation", "fm_information_share_rotation")
 
 
 @dataclass(frozen=True)
@@ -57,14 +58,12 @@ def pose_information_traces(G: torch.Tensor, disps: torch.Tensor, intr: torch.Te
         raise ValueError("the re-projection term is needed (its rows come first in the stacked system)")
     r, Wt, Ji, Jj, Jz = linearise(G, disps, intr, ii, jj, target, weight, maps, fweight, settings)
     N = G.shape[0]
-    nf = N - n_fixed
     rows = torch.arange(Wt.shape[-1], device=Wt.device)
     out = []
     for keep in (rows < REPROJECTION_ROWS, rows >= REPROJECTION_ROWS):
-        H, _, Eb, C, _ = normal_equations(r, Wt * keep.to(Wt.dtype), Ji, Jj, Jz, ii, jj, N, settings.eta)
-        Hf = H[n_fixed:, n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, 6 * nf)
-        Ef = Eb[n_fixed:].permute(0, 2, 1, 3).reshape(6 * nf, -1)
-        diag = torch.diagonal(Hf - (Ef / C.reshape(-1)) @ Ef.T).reshape(nf, 6)
+        S = depth_reduced_system(*normal_equations(r, Wt * keep.to(Wt.dtype), Ji, Jj, Jz, ii, jj, N, settings.eta),
+                                 n_fixed)[0]
+        diag = torch.diagonal(S).reshape(N - n_fixed, 6)
         out.append(PoseInformation(float(diag[:, TRANSLATION].sum()), float(diag[:, ROTATION].sum())))
     return out[0], out[1]
 
@@ -84,8 +83,9 @@ def feature_metric_information_share(res: ClipResult, G0: torch.Tensor, disps0: 
     full-resolution intrinsics; ``settings`` as given to ``run_clip``.
 
     Returns:
-        ``fm_information_share`` (both blocks' traces summed), ``fm_information_share_translation`` and
-        ``fm_information_share_rotation``, each a list over the iterations, in [0, 1].
+        the ``SHARE_CURVES``: ``fm_information_share`` (both blocks' traces summed),
+        ``fm_information_share_translation`` and ``fm_information_share_rotation``, each a list over the
+        iterations, in [0, 1].
     """
     if res.app is None:
         raise ValueError("the clip was run without the feature-metric factor (no appearance features)")
@@ -102,5 +102,4 @@ def feature_metric_information_share(res: ClipResult, G0: torch.Tensor, disps0: 
             trans.append(_share(i_f.translation, i_r.translation))
             rot.append(_share(i_f.rotation, i_r.rotation))
             G, disps = st.G, st.disps
-    return {"fm_information_share": total, "fm_information_share_translation": trans,
-            "fm_information_share_rotation": rot}
+    return dict(zip(SHARE_CURVES, (total, trans, rot)))
