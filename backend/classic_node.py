@@ -7,7 +7,7 @@ from pathlib import Path
 
 from dvi_common.data.types import ImuNoise, PinholeCamera
 from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage
-from dvi_common.trajectory_io import TumWriter, write_tum
+from dvi_common.trajectory_io import TumWriter, write_keyframes
 from dvi_common.transport.base import TOPIC_FEATURES, TOPIC_IMU, TOPIC_STATE
 
 from .classic_vio import ClassicVioBackend, ClassicVioConfig
@@ -66,7 +66,7 @@ def run_classic_backend(transport, cameras: list[PinholeCamera], imu_noise: ImuN
         if not backend.initialised:
             log.warning("backend: never initialised (%d frames): no poses", handled)
         keyframes = backend.keyframe_trajectory()
-        write_tum(out / KEYFRAMES_FILE, keyframes)
+        write_keyframes(out, keyframes, KEYFRAMES_FILE)
         life.announce(FINISHED, handled, f"keyframes={len(keyframes)}")
     log.info("backend: %d frames handled, %d poses written, %d keyframes", handled, writer.count, len(keyframes))
     return {"frames": handled, "poses_written": writer.count, "keyframes": len(keyframes),

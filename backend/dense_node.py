@@ -10,7 +10,7 @@ from pathlib import Path
 from dvi_common.data.types import ImuNoise, PinholeCamera
 from dvi_common.payloads import Header
 from dvi_common.pipeline.lifecycle import FINISHED, Lifecycle, stage
-from dvi_common.trajectory_io import TumWriter, write_tum
+from dvi_common.trajectory_io import TumWriter, write_keyframes, write_tum
 from dvi_common.transport.base import TOPIC_FACTORS, TOPIC_IMU, TOPIC_STATE
 
 from .dense_vio import DenseVioBackend, DenseVioConfig
@@ -74,7 +74,7 @@ def run_dvi_backend(transport, camera: PinholeCamera, imu_noise: ImuNoise, imu_r
             writer.write(t, T)
         keyframes = be.keyframe_trajectory() if be.archive else None
         if keyframes is not None:
-            write_tum(out / KEYFRAMES_FILE, keyframes)
+            write_keyframes(out, keyframes, KEYFRAMES_FILE)
         if (glob := be.global_trajectory()) is not None:
             write_tum(out / GLOBAL_FILE, glob)
         life.announce(FINISHED, handled)

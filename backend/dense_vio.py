@@ -475,9 +475,14 @@ class DenseVioBackend:
         return out
 
     def _trajectory(self, values: gtsam.Values) -> Trajectory:
-        """Every keyframe so far, in order, at its pose in ``values``."""
+        """Every keyframe so far, in order, at its pose in ``values`` (with an IMU: and its velocity and biases)."""
         kfs = [self.archive[n] for n in sorted(self.archive)]
-        return Trajectory(np.array([k.t for k in kfs]), np.stack([values.atPose3(X(k.n)).matrix() for k in kfs]))
+        t, T = np.array([k.t for k in kfs]), np.stack([values.atPose3(X(k.n)).matrix() for k in kfs])
+        if not self.inertial:
+            return Trajectory(t, T)
+        biases = [values.atConstantBias(B(k.n)) for k in kfs]
+        return Trajectory(t, T, np.stack([values.atVector(V(k.n)) for k in kfs]),
+                          np.stack([b.gyroscope() for b in biases]), np.stack([b.accelerometer() for b in biases]))
 
     def global_state(self, stamp: float = 0.0) -> StatePayload:
         """Every keyframe (oldest first) at its current estimate, with inverse depths."""

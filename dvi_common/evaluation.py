@@ -295,6 +295,34 @@ def evaluate(est: Trajectory, gt: Trajectory, align: str = "se3", max_diff: floa
     )
 
 
+def bias_errors(est: Trajectory, gt: Trajectory) -> dict | None:
+    """IMU bias errors of estimated keyframe states against ground truth carrying biases (our generator,
+    EuRoC), both in the IMU frame; no alignment is needed, biases are frame-local.
+
+    Args:
+        est: keyframe states with ``gyro_bias`` (rad/s) and ``accel_bias`` (m/s^2), (N,3) at ``t`` (N,).
+        gt: ground truth with ``gyro_bias`` and ``accel_bias`` (M,3), linearly interpolated to ``est.t``.
+
+    Returns:
+        None when either side lacks biases or no keyframe lies inside the ground truth's time range; else
+        ``gyro_bias_rmse`` / ``accel_bias_rmse`` (RMS over keyframes of the error's norm) and
+        ``gyro_bias_mean_err`` / ``accel_bias_mean_err`` (the mean error vector: a steady offset, e.g. one
+        that absorbs a visual rotation bias, shows here rather than as noise).
+    """
+    if est.gyro_bias is None or est.accel_bias is None or gt.gyro_bias is None or gt.accel_bias is None:
+        return None
+    inside = (est.t >= gt.t[0]) & (est.t <= gt.t[-1])
+    if not inside.any():
+        return None
+    out = {}
+    for name, e, g in (("gyro", est.gyro_bias, gt.gyro_bias), ("accel", est.accel_bias, gt.accel_bias)):
+        ref = np.stack([np.interp(est.t[inside], gt.t, g[:, a]) for a in range(3)], -1)
+        err = e[inside] - ref
+        out[f"{name}_bias_rmse"] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
+        out[f"{name}_bias_mean_err"] = err.mean(0).tolist()
+    return out
+
+
 def load_trajectory(path: str | Path) -> Trajectory:
     """Load a trajectory from a TUM file, or the ground truth of a dataset folder.
 

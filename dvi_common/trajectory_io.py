@@ -1,4 +1,6 @@
-"""Trajectory files in TUM format: ``t tx ty tz qx qy qz qw`` per line, seconds and metres."""
+"""Trajectory files in TUM format: ``t tx ty tz qx qy qz qw`` per line, seconds and metres; and the keyframe
+states file beside them: ``t vx vy vz bgx bgy bgz bax bay baz`` (world-frame velocity m/s, gyro bias rad/s,
+accelerometer bias m/s^2, both in the IMU frame), comma-separated, where a visual-inertial run has them."""
 
 from __future__ import annotations
 
@@ -40,6 +42,47 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
         fh.write("# timestamp tx ty tz qx qy qz qw\n")
         for t, T in zip(traj.t, traj.T):
             fh.write(format_tum_line(float(t), T))
+
+
+STATES_FILE = "keyframe_states.csv"  # beside keyframes.tum: each keyframe's velocity and IMU biases
+_STATES_HEADER = ("# timestamp [s], v_x [m s^-1], v_y, v_z (world), b_w_x [rad s^-1], b_w_y, b_w_z, "
+                  "b_a_x [m s^-2], b_a_y, b_a_z (IMU frame)\n")
+
+
+def has_states(traj: Trajectory) -> bool:
+    """Whether ``traj`` carries velocities and both biases (a visual-inertial estimate)."""
+    return traj.velocity is not None and traj.gyro_bias is not None and traj.accel_bias is not None
+
+
+def write_states(path: str | Path, traj: Trajectory) -> None:
+    """Write the velocities and biases of ``traj`` (overwrites); ValueError when it has none."""
+    if not has_states(traj):
+        raise ValueError("the trajectory has no velocities and biases to write")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = np.column_stack([traj.t, traj.velocity, traj.gyro_bias, traj.accel_bias])
+    with open(path, "w") as fh:
+        fh.write(_STATES_HEADER)
+        for r in rows:
+            fh.write(",".join(f"{x:.9f}" for x in r) + "\n")
+
+
+def read_states(path: str | Path) -> Trajectory:
+    """Read a keyframe states file as a Trajectory whose poses are identity (only ``t``, velocity and
+    biases carry data). Unordered stamps or a NaN raise DataError; duplicate stamps are dropped (logged)."""
+    tab = read_table(path, n_numeric=10, sep=",")
+    v = tab.values
+    v = v[check_increasing(v[:, 0], tab.path, tab.lines)]
+    return Trajectory(v[:, 0].copy(), np.repeat(np.eye(4)[None], len(v), axis=0), v[:, 1:4].copy(),
+                      v[:, 4:7].copy(), v[:, 7:10].copy())
+
+
+def write_keyframes(out: str | Path, traj: Trajectory, name: str = "keyframes.tum") -> None:
+    """Write ``traj`` as ``out/name`` (TUM) and, when it carries them, its velocities and biases as
+    ``out/STATES_FILE``."""
+    write_tum(Path(out) / name, traj)
+    if has_states(traj):
+        write_states(Path(out) / STATES_FILE, traj)
 
 
 class TumWriter:

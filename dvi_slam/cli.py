@@ -312,7 +312,7 @@ def cmd_confidence(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from dvi_common.data.open import open_sequence
 
-    from .run import RunFailed, RunOptions, evaluate_run, launch, run_sequential
+    from .run import RunFailed, RunOptions, clear_outputs, evaluate_run, launch, run_sequential
 
     if args.system == "dvi":
         args.sensors = args.sensors or "mono-imu"
@@ -333,6 +333,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
+    clear_outputs(out)
     # a SIGTERM / SIGHUP to this process must still stop the children (the finally blocks do that)
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: sys.exit(143))
@@ -367,7 +368,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
 
     from .dvi_run import check_sensors, load_network, resolve_precision, run_dvi_sequential
     from .resolution import stride_error
-    from .run import RunFailed, RunOptions, evaluate_run, launch
+    from .run import RunFailed, RunOptions, clear_outputs, evaluate_run, launch
 
     precision = resolve_precision(args.precision, args.onnx)  # before any process starts; metrics record it
     _, train_cfg = load_network(args.weights) if args.weights else (None, {})
@@ -385,6 +386,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
     if len(seq) == 0 or (args.max_frames is not None and args.max_frames < 1):
         raise DataError("no frames to run on", args.dataset)
     out = Path(args.out)
+    clear_outputs(out)
     opt = RunOptions(system="dvi", sensors=args.sensors, solver=args.solver, window=args.window, resolution=resolution,
                      timeout_s=args.timeout, max_frames=args.max_frames, realtime=args.realtime,
                      weights=args.weights, iterations=args.iterations, onnx=args.onnx,

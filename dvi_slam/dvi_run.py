@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from dvi_common.errors import DataError
-from dvi_common.trajectory_io import TumWriter, write_tum
+from dvi_common.trajectory_io import TumWriter, write_keyframes, write_tum
 
 from .learned_options import INFERENCE_PRECISIONS
 
@@ -179,7 +179,7 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
         session.finish()
         for t, T in be.flush():
             writer.write(t, T)
-    write_tum(out / "keyframes.tum", be.keyframe_trajectory())
+    write_keyframes(out, be.keyframe_trajectory())
     if (glob := be.global_trajectory()) is not None:
         write_tum(out / GLOBAL_FILE, glob)
     log.info("%d keyframes, %d of them at rest (zero-motion update)", keyframes, be.zero_motion_keyframes)

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dvi_common.errors import DataError
-from dvi_common.trajectory_io import TumWriter, read_tum, write_tum
+from dvi_common.trajectory_io import STATES_FILE, TumWriter, read_states, read_tum, write_keyframes
 
 from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT
 from .resolution import resolution_text
@@ -209,8 +209,16 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
         k_end = imu_index_after(seq.imu, float(seq.frame_times[n - 1]) + TRAILING_IMU_S)
         for k in range(k_imu, k_end):
             emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
-    write_tum(out / KEYFRAMES_FILE, be.keyframe_trajectory())
+    write_keyframes(out, be.keyframe_trajectory(), KEYFRAMES_FILE)
     return {"wall_s": time.time() - t0}
+
+
+def clear_outputs(out: Path) -> None:
+    """Remove the files a run writes at its end (keyframes, states, global phase, metrics, plot) from a
+    previous run in ``out``, so a run that stops early or writes fewer (no IMU states, no global phase) is
+    not evaluated with another run's."""
+    for name in (KEYFRAMES_FILE, STATES_FILE, GLOBAL_FILE, METRICS_FILE, PLOT_FILE):
+        (out / name).unlink(missing_ok=True)
 
 
 def _read_or_empty(path: Path):
@@ -224,7 +232,7 @@ def _read_or_empty(path: Path):
 
 def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool) -> dict:
     """Write metrics.json and the trajectory plot for a finished run."""
-    from dvi_common.evaluation import evaluate
+    from dvi_common.evaluation import bias_errors, evaluate
     from dvi_common.pipeline.player import frames_to_run
     from dvi_common.plotting import plot_trajectories
 
@@ -269,6 +277,9 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
         if len(glob) >= 3:  # the learned system's global (VI-SLAM) phase
             metrics["global_keyframe_ate_rmse"] = evaluate(glob, gt, align="se3").ate_rmse
             metrics["global_keyframe_ate_scale_rmse"] = evaluate(glob, gt, align="sim3").ate_rmse
+        states = out / STATES_FILE
+        if states.is_file() and (biases := bias_errors(read_states(states), gt)) is not None:
+            metrics.update(biases)
         plot_trajectories(r_se3, out / PLOT_FILE, title=f"{opt.system} {opt.sensors} {opt.solver} on {seq.name}")
     (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics

@@ -17,6 +17,7 @@ from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 from .brightness import BRIGHTNESS_MODES, RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
 from .clip_solver import run_clip
 from .dba import FM_BASIN_PX, DbaSettings
+from .lie_torch import so3_log
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
 from .train.data import HELD_OUT_SEED_START, ClipTensors, add_imu_terms, make_clip_tensors, synthetic_clip
@@ -219,6 +220,31 @@ def free_pose_rotation_error_deg(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: i
     return float(torch.rad2deg(torch.atan2(sin, cos)).mean())
 
 
+def free_pose_rotation_scale_terms(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: int) -> tuple[float, float]:
+    """(sum of r_est . r_gt, sum of |r_gt|^2) over the free frames, with r the rotation vector (rad) from the
+    first (fixed) frame to each, for camera-from-world poses G, G_gt (N,4,4).
+
+    Their ratio, pooled over clips, is the estimated rotation's magnitude along the true axis as a fraction
+    of the true one: 1 is unbiased, below 1 the system under-turns. A rotation error (the angle of
+    ``R R_gt^T``) does not tell a shrunk rotation from a noisy one; this does, and a steady shrinkage is what a
+    gyro bias estimate absorbs in a VIO (the heading then drifts with the turning).
+    """
+    rel = G[n_fixed:, :3, :3].double() @ G[:1, :3, :3].double().transpose(-1, -2)
+    rel_gt = G_gt[n_fixed:, :3, :3].double() @ G_gt[:1, :3, :3].double().transpose(-1, -2)
+    r, r_gt = so3_log(rel), so3_log(rel_gt)
+    return float((r * r_gt).sum()), float((r_gt * r_gt).sum())
+
+
+def _pooled_ratio(terms: list[tuple[float, float]]) -> float | None:
+    den = sum(d for _, d in terms)
+    return sum(n for n, _ in terms) / den if den > 0 else None
+
+
+def _median_ratio(terms: list[tuple[float, float]]) -> float | None:
+    ratios = [n / d for n, d in terms if d > 0]
+    return float(np.median(ratios)) if ratios else None
+
+
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
     """Mean (and median) pose / rotation / flow errors before and after ``s.iters`` iterations, the pose error after each
     iteration (``pose_err_per_iter``), and each clip's under ``per_clip``; flow EPE in full-res pixels (means
@@ -228,6 +254,7 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
     dev = resolve_device(device)
     model = model.to(dev)
     pe0, pe1, fe0, fe1, re0, re1, curves = [], [], [], [], [], [], []
+    sc0, sc1 = [], []
     with torch.no_grad():
         for c in clips:
             c = c.to(dev)
@@ -240,6 +267,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
             pe1.append(curves[-1][-1])
             re0.append(free_pose_rotation_error_deg(c.G0, c.G_gt, s.fixed_poses))
             re1.append(free_pose_rotation_error_deg(last.G, c.G_gt, s.fixed_poses))
+            sc0.append(free_pose_rotation_scale_terms(c.G0, c.G_gt, s.fixed_poses))
+            sc1.append(free_pose_rotation_scale_terms(last.G, c.G_gt, s.fixed_poses))
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
@@ -251,11 +280,15 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
            "pose_err_init_median": float(np.median(pe0)), "pose_err_final_median": float(np.median(pe1)),
            "rot_err_init_deg": float(np.mean(re0)), "rot_err_final_deg": float(np.mean(re1)),
            "rot_err_final_median_deg": float(np.median(re1)),
+           # signed: the turn's magnitude along the true axis, pooled over clips (1: unbiased, < 1: under-turns)
+           "rot_scale_init": _pooled_ratio(sc0), "rot_scale_final": _pooled_ratio(sc1),
+           "rot_scale_final_median": _median_ratio(sc1),
            # the loop's convergence: mean / median over clips after each iteration
            "pose_err_per_iter": np.mean(curves, 0).round(5).tolist(),
            "pose_err_per_iter_median": np.median(curves, 0).round(5).tolist()}
-    per_clip = [{"pose_err_init": a, "pose_err_final": b, "rot_err_init_deg": c, "rot_err_final_deg": d}
-                for a, b, c, d in zip(pe0, pe1, re0, re1)]
+    per_clip = [{"pose_err_init": a, "pose_err_final": b, "rot_err_init_deg": c, "rot_err_final_deg": d,
+                 "rot_scale_final": n / den if den > 0 else None}
+                for a, b, c, d, (n, den) in zip(pe0, pe1, re0, re1, sc1)]
     if fe0:
         out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1)),
                     "flow_epe_init_median": float(np.median(fe0)), "flow_epe_final_median": float(np.median(fe1))})

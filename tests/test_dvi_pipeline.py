@@ -15,7 +15,7 @@ from dvi_common.data.open import open_sequence
 from dvi_common.errors import DataError
 from dvi_common.synth.asl_writer import write_asl
 from dvi_common.synth.generator import SynthConfig
-from dvi_common.trajectory_io import read_tum
+from dvi_common.trajectory_io import STATES_FILE, read_states, read_tum
 from dvi_slam.dvi_run import run_dvi_sequential
 from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
 from frontend.net.config import TINY_NET as TINY
@@ -46,6 +46,10 @@ def test_sequential_run_writes_a_pose_per_frame(sequence, tmp_path):
     assert np.all(np.isfinite(traj.T)) and np.allclose(traj.T[:, 3], [0, 0, 0, 1])
     # keyframes are at least every MAX_KEYFRAME_GAP_S apart in time
     assert np.diff(kfs.t).max() <= DviFrontendConfig().max_keyframe_gap_s + 0.051
+    states = read_states(out / STATES_FILE)  # each keyframe's velocity and biases, at the keyframe times
+    assert np.allclose(states.t, kfs.t)
+    assert states.velocity.shape == states.gyro_bias.shape == states.accel_bias.shape == (len(kfs.t), 3)
+    assert np.abs(states.velocity).max() > 0 and np.abs(states.gyro_bias).max() > 0  # estimated, not blank
 
 
 def test_frontend_graph_edges_and_forgetting(sequence):
@@ -131,6 +135,8 @@ def test_three_processes_over_zenoh_match_the_sequential_run(sequence, tmp_path)
     assert not np.allclose(ga.T, kfs.T, atol=1e-6)  # and it moved the keyframes
     m = json.loads(r_seq.stdout.strip().splitlines()[-1])
     assert m["global_keyframe_ate_rmse"] is not None
+    # the generator's ground truth carries biases: the run's keyframe biases are scored against them
+    assert m["gyro_bias_rmse"] >= 0 and len(m["gyro_bias_mean_err"]) == 3 and m["accel_bias_rmse"] >= 0
     assert m["resolution"] == "128x96"  # the default: twice the checkpoint's 64x48 training size
     assert m["precision"] == "fp32"  # the default network precision
     for name in ("player", "frontend", "backend"):
@@ -144,6 +150,7 @@ def test_other_sensor_setups_run(sequence, tmp_path, sensors):
     run_dvi_sequential(seq, tmp_path / sensors, str(weights), window=4, iterations=1, max_frames=12, sensors=sensors)
     traj = read_tum(tmp_path / sensors / "trajectory.tum")
     assert len(traj.t) == 12 and np.all(np.isfinite(traj.T))
+    assert (tmp_path / sensors / STATES_FILE).is_file() == sensors.endswith("imu")  # no IMU, no biases
 
 
 def test_rgbd_frames_without_depth_are_skipped(sequence, tmp_path):

@@ -12,9 +12,10 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from dvi_common.errors import DataError
-from frontend.evaluate_clips import free_pose_rotation_error_deg
+from frontend.evaluate_clips import free_pose_rotation_error_deg, free_pose_rotation_scale_terms
 from frontend.rotation_clips import (SourceCamera, draw_rotations, mean_rotation_flow, recorded_sources,
                                      rotation_clip, view_maps, virtual_intrinsics)
 
@@ -98,6 +99,30 @@ def test_rotation_error_is_the_angle_of_the_free_frames():
     assert free_pose_rotation_error_deg(G, G_gt, 1) == pytest.approx(5.0, abs=1e-4)  # mean of 0 and 10 deg
 
 
+def _camera_from_world(rotvec) -> torch.Tensor:
+    G = torch.eye(4, dtype=torch.float64)
+    G[:3, :3] = torch.from_numpy(Rotation.from_rotvec(rotvec).as_matrix())
+    return G
+
+
+def test_rotation_scale_reads_a_shrunk_turn_and_not_a_sideways_error():
+    """Free frames turned 0.9x as far as the truth about the truth's axes read 0.9; an error across the axis
+    (same size as the truth's turn, perpendicular) reads 1: it is no shrinkage."""
+    base = np.array([0.02, -0.01, 0.03])  # the first (fixed) frame is not at the identity
+    turns = [np.array([0.0, 0.1, 0.0]), np.array([0.05, 0.0, 0.12]), np.array([-0.2, 0.03, 0.0])]
+    G_gt = torch.stack([_camera_from_world(base)] * 2 + [_camera_from_world(base) @ _camera_from_world(w) for w in turns])
+    shrunk = G_gt.clone()
+    for k, w in enumerate(turns):
+        shrunk[2 + k] = _camera_from_world(base) @ _camera_from_world(0.9 * w)
+    num, den = free_pose_rotation_scale_terms(shrunk, G_gt, 2)
+    assert num / den == pytest.approx(0.9, abs=1e-6)
+    assert den == pytest.approx(sum(float(w @ w) for w in turns), rel=1e-6)
+    side = G_gt.clone()
+    side[2] = _camera_from_world(base) @ _camera_from_world(turns[0] + np.array([0.0, 0.0, 0.1]))
+    num, den = free_pose_rotation_scale_terms(side[:3], G_gt[:3], 2)
+    assert num / den == pytest.approx(1.0, abs=1e-9)
+
+
 @needs_excerpt
 def test_real_excerpt_sources_stand_still_and_a_moving_recording_is_refused(tmp_path):
     src, sources, motions = recorded_sources(str(EUROC_EXCERPT), 2, 7, 2)
@@ -138,6 +163,10 @@ def test_eval_rotation_command_reports_rotation_and_flow_errors():
         # zero flow's error is the motion: consecutive views' flow on the radius-1 edges, twice that on radius 2
         assert row["mean_flow_px"] < row["flow_epe_init"] < 2 * row["mean_flow_px"]
         assert "source_motion_deg" in row and "pose_err_final" not in row
+        assert np.isfinite(row["rot_scale_final"])
+    # free views 2..6 start at view 1's pose, one equal step along the clip's axis: sum(k) / sum(k^2) = 20 / 90
+    assert out["rot_scale_init"] == pytest.approx(20.0 / 90.0, abs=1e-6)
+    assert np.isfinite(out["rot_scale_final"]) and np.isfinite(out["rot_scale_final_median"])
     bad = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "eval-rotation", "synthetic", "--single-frame"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "single-frame" in bad.stderr
