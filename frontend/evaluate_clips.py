@@ -17,7 +17,7 @@ from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 from .brightness import BRIGHTNESS_MODES, RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
 from .clip_solver import run_clip
 from .dba import FM_BASIN_PX, DbaSettings
-from .lie_torch import so3_log
+from .lie_torch import so3_exp, so3_log
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
 from .train.data import HELD_OUT_SEED_START, ClipTensors, add_imu_terms, make_clip_tensors, synthetic_clip
@@ -233,6 +233,19 @@ def free_pose_rotation_scale_terms(G: torch.Tensor, G_gt: torch.Tensor, n_fixed:
     rel_gt = G_gt[n_fixed:, :3, :3].double() @ G_gt[:1, :3, :3].double().transpose(-1, -2)
     r, r_gt = so3_log(rel), so3_log(rel_gt)
     return float((r * r_gt).sum()), float((r_gt * r_gt).sum())
+
+
+def scaled_turn(G: torch.Tensor, factor: float) -> torch.Tensor:
+    """Camera-from-world poses G (N,4,4) whose rotation from the first frame is ``factor`` times as far about
+    the same axis (``exp(factor log(R_k R_0^T)) R_0``), with every camera centre kept: a turn-scaled
+    initialisation, e.g. to ask whether a solve ends where it started (``launch_scripts/bench_turn_anchor.py``)."""
+    R, t = G[:, :3, :3], G[:, :3, 3]
+    centres = -(R.transpose(-1, -2) @ t[..., None])[..., 0]
+    R_new = so3_exp(factor * so3_log(R @ R[:1].transpose(-1, -2))) @ R[:1]
+    out = G.clone()
+    out[:, :3, :3] = R_new
+    out[:, :3, 3] = -(R_new @ centres[..., None])[..., 0]
+    return out
 
 
 def _pooled_ratio(terms: list[tuple[float, float]]) -> float | None:

@@ -15,7 +15,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dvi_common.errors import DataError
-from frontend.evaluate_clips import free_pose_rotation_error_deg, free_pose_rotation_scale_terms
+from frontend.evaluate_clips import free_pose_rotation_error_deg, free_pose_rotation_scale_terms, scaled_turn
 from frontend.rotation_clips import (SourceCamera, draw_rotations, mean_rotation_flow, recorded_sources,
                                      rotation_clip, view_maps, virtual_intrinsics)
 
@@ -121,6 +121,21 @@ def test_rotation_scale_reads_a_shrunk_turn_and_not_a_sideways_error():
     side[2] = _camera_from_world(base) @ _camera_from_world(turns[0] + np.array([0.0, 0.0, 0.1]))
     num, den = free_pose_rotation_scale_terms(side[:3], G_gt[:3], 2)
     assert num / den == pytest.approx(1.0, abs=1e-9)
+
+
+def test_scaled_turn_scales_the_rotation_and_keeps_the_camera_centres():
+    base = np.array([0.02, -0.01, 0.03])
+    turns = [np.zeros(3), np.array([0.0, 0.1, 0.0]), np.array([0.05, 0.0, 0.12]), np.array([-0.2, 0.03, 0.0])]
+    G = torch.stack([_camera_from_world(base) @ _camera_from_world(w) for w in turns])
+    G[:, :3, 3] = torch.tensor([[0.0, 0.0, 0.0], [0.3, -0.1, 0.2], [1.0, 0.5, -0.4], [-0.7, 0.2, 0.9]], dtype=G.dtype)
+    for f in (0.97, 1.0, 1.25):
+        S = scaled_turn(G, f)
+        num, den = free_pose_rotation_scale_terms(S, G, 1)
+        assert num / den == pytest.approx(f, abs=1e-9)
+        centre = lambda T: -(T[:, :3, :3].transpose(-1, -2) @ T[:, :3, 3:])[..., 0]
+        assert torch.allclose(centre(S), centre(G), atol=1e-12)
+        assert torch.allclose(S[0], G[0], atol=1e-12)  # the first frame is the reference
+        assert torch.allclose(S[:, :3, :3] @ S[:, :3, :3].transpose(-1, -2), torch.eye(3, dtype=G.dtype).expand(4, 3, 3), atol=1e-12)
 
 
 @needs_excerpt
