@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import statistics
 import tempfile
 import time
@@ -24,7 +25,7 @@ from pathlib import Path
 import torch
 
 from dvi_slam.resolution import parse_resolution
-from frontend.clip_solver import clip_edges
+from frontend.clip_solver import clip_edges, resolve_net_dtype
 from frontend.net.config import net_config_from
 from frontend.train.trainer import Trainer, load_config_file, train_config_from
 
@@ -52,6 +53,21 @@ def matmul_gflops() -> float:
     for _ in range(MATMUL_REPEATS):
         a @ b
     return 2 * MATMUL_SIZE ** 3 * MATMUL_REPEATS / (time.perf_counter() - t0) / 1e9
+
+
+SPEED_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")  # the vector units the step's kernels can use
+
+
+def cpu_model() -> str:
+    """The host CPU's model name and which of ``SPEED_FLAGS`` it has (``/proc/cpuinfo``; the platform's
+    processor string elsewhere)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or "unknown"
+    name = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), "unknown")
+    flags = set(next((ln.split(":", 1)[1].split() for ln in info if ln.startswith("flags")), []))
+    return f"{name} ({' '.join(f for f in SPEED_FLAGS if f in flags) or 'none of ' + '/'.join(SPEED_FLAGS)})"
 
 
 def main() -> None:
@@ -96,7 +112,9 @@ def main() -> None:
            "edges": len(clip_edges(cfg.frames, cfg.edge_radius)[0]), "autocast": cfg.autocast,
            "median_s": round(statistics.median(steady), 3), "min_s": round(min(steady), 3),
            "max_s": round(max(steady), 3), "phase_median_s": phase_median, "steps": len(steady),
-           "date": time.strftime("%Y-%m-%d")}
+           "date": time.strftime("%Y-%m-%d"),
+           # the step's time depends on the host far more than on the code: say which one, and what auto chose
+           "net_dtype": str(resolve_net_dtype(cfg.autocast, torch.device("cpu"))), "cpu": cpu_model()}
     if flops is not None:
         rate = matmul_gflops()
         res.update({"forward_gflop": round(flops, 1), "host_matmul_gflops": round(rate, 1),
