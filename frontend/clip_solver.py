@@ -182,7 +182,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
              settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
              vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None,
-             perturb=None, solver_grad: bool = False) -> "ClipResult":
+             perturb=None, solver_grad: bool = False, imu_weight_scale: float = 1.0) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -201,7 +201,12 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             predicted at iteration k is trained only by the losses of iteration k, not by what its step does
             to the iterations after it. Visual clips only: the IMU term is linearised on the detached state
             (:func:`frontend.dba._imu_linearisation`), so its step would pass wrong gradients back.
+        imu_weight_scale: diagnostics: a constant (> 0) times the IMU weight of every pair (w^u or 1), to
+            measure how much the IMU factor's weight can move the solution at all
+            (``launch_scripts/bench_imu_weight.py``).
     """
+    if not imu_weight_scale > 0:
+        raise ValueError(f"imu_weight_scale must be > 0, got {imu_weight_scale}")
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
     use_imu = imu is not None and imu_mode != "off"
@@ -254,7 +259,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         s = replace(settings, fm_scale=scale)
         if use_imu:
             w_pair = w_u[pair_edge] if imu_mode == "learned" else w_u.new_ones(len(pair_edge))
-            terms = replace(imu, weight=w_pair.double())
+            terms = replace(imu, weight=imu_weight_scale * w_pair.double())
             Gd, dd = G.double(), disps.double()
             if not solver_grad:
                 vel, bias = vel.detach(), bias.detach()

@@ -498,6 +498,24 @@ def test_solver_grad_trains_an_early_weight_by_the_later_iterations():
                  vel0=vi.vel0, solver_grad=True)
 
 
+def test_imu_weight_scale_reaches_the_visual_inertial_solve():
+    """Scale 1 is the default solve to the bit; a much smaller IMU weight moves the free poses; a weight
+    scale that is not positive is refused."""
+    torch.manual_seed(0)
+    m = DVINet(TINY).eval()
+    vi = synthetic_clip(5, 96, 64, n_frames=3, edge_radius=1, n_fixed=1, with_imu=True)
+    args = (m, vi.images, vi.intr, vi.G0, vi.disps0, vi.ii, vi.jj, 1, 2)
+    with torch.no_grad():
+        base = run_clip(*args, imu=vi.imu, imu_mode="fixed", vel0=vi.vel0).states[-1].G
+        same = run_clip(*args, imu=vi.imu, imu_mode="fixed", vel0=vi.vel0, imu_weight_scale=1.0).states[-1].G
+        weak = run_clip(*args, imu=vi.imu, imu_mode="fixed", vel0=vi.vel0, imu_weight_scale=1e-6).states[-1].G
+    assert torch.equal(base, same)
+    assert float((weak[1:, :3, 3] - base[1:, :3, 3]).abs().max()) > 1e-4
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="imu_weight_scale"):
+            run_clip(*args, imu=vi.imu, imu_mode="fixed", vel0=vi.vel0, imu_weight_scale=bad)
+
+
 def test_a_non_finite_gradient_skips_the_step_and_keeps_the_weights(tmp_path):
     cfg = TrainConfig(stage=1, steps=2, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2)
     torch.manual_seed(0)
