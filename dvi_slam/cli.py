@@ -112,6 +112,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     net_d, train_d = load_config_file(args.config)
     train_d = apply_overrides(train_d, args.set)
+    net_d = apply_overrides(net_d, args.net_set)
     tcfg = train_config_from(train_d, stage=args.stage, steps=args.steps, threads=args.threads,
                              init_from=args.init_from, trainable_from=args.trainable_from, base_seed=args.seed,
                              metric_after=args.metric_after,
@@ -633,6 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a train: option of the config, e.g. --set validate_every=250 --set "
                         "losses.target_flow=3 (repeatable; applied before the options above)")
+    t.add_argument("--net-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a net: option of the config, e.g. --net-set imu_weight_min=1.0e-6 (repeatable); "
+                        "the network shape must still fit --init-from's weights")
     t.add_argument("--no-plot", action="store_true")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)

@@ -182,7 +182,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
              settings: DbaSettings | None = None, imu=None, imu_mode: str = "off",
              vel0: torch.Tensor | None = None, net_dtype: torch.dtype | None = None,
-             perturb=None, solver_grad: bool = False, imu_weight_scale: float = 1.0) -> "ClipResult":
+             perturb=None, solver_grad: bool = False, imu_weight_scale: "float | torch.Tensor" = 1.0) -> "ClipResult":
     """Iterate network updates and DBA steps.
 
     Args:
@@ -201,12 +201,14 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
             predicted at iteration k is trained only by the losses of iteration k, not by what its step does
             to the iterations after it. Visual clips only: the IMU term is linearised on the detached state
             (:func:`frontend.dba._imu_linearisation`), so its step would pass wrong gradients back.
-        imu_weight_scale: diagnostics: a constant (> 0) times the IMU weight of every pair (w^u or 1), to
-            measure how much the IMU factor's weight can move the solution at all
+        imu_weight_scale: diagnostics: a factor (> 0) on the IMU weight (w^u or 1) of every pair, or one per
+            pair k -> k+1 ((N-1,)), to measure how much the IMU factor's weight can move the solution
             (``launch_scripts/bench_imu_weight.py``).
     """
-    if not imu_weight_scale > 0:
-        raise ValueError(f"imu_weight_scale must be > 0, got {imu_weight_scale}")
+    scale_t = torch.as_tensor(imu_weight_scale, dtype=torch.float64)
+    if scale_t.ndim > 1 or (scale_t.ndim == 1 and len(scale_t) != G0.shape[0] - 1) or not bool((scale_t > 0).all()) \
+            or not bool(torch.isfinite(scale_t).all()):
+        raise ValueError(f"imu_weight_scale must be > 0 and finite, one value or one per pair, got {imu_weight_scale}")
     if imu_mode not in IMU_MODES:
         raise ValueError(f"imu mode must be one of {IMU_MODES}")
     use_imu = imu is not None and imu_mode != "off"
@@ -259,7 +261,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         s = replace(settings, fm_scale=scale)
         if use_imu:
             w_pair = w_u[pair_edge] if imu_mode == "learned" else w_u.new_ones(len(pair_edge))
-            terms = replace(imu, weight=imu_weight_scale * w_pair.double())
+            terms = replace(imu, weight=scale_t.to(w_pair.device) * w_pair.double())
             Gd, dd = G.double(), disps.double()
             if not solver_grad:
                 vel, bias = vel.detach(), bias.detach()

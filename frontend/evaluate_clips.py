@@ -41,6 +41,7 @@ class ClipEvalSettings:
     fm_gate_px: float = FM_BASIN_PX
     imu_mode: str = "off"
     variety: str = "standard"  # synthetic clips: the world family (dvi_common.synth.generator.WORLD_VARIETIES)
+    imu_fault: float = 0.0  # synthetic visual-inertial clips: probability of a faulty IMU pair (frontend.train.data.with_imu_fault)
     imu_bias: str = "auto"  # dataset IMU clips: auto | estimate | zero (IMU_BIAS_MODES)
     brightness: str = "auto"  # dataset clips: auto (each clip's first frame into brightness_band) | off
     brightness_band: tuple[float, float] | None = RENDERED_BRIGHTNESS_BAND  # the network's (settings_for_checkpoint)
@@ -206,7 +207,7 @@ def ground_truth_bias(gt, t: float) -> np.ndarray | None:
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:
     """Held-out synthetic clips (seeds from HELD_OUT_SEED_START, never used for training)."""
     return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.fixed_poses, s.with_imu,
-                           variety=s.variety)
+                           variety=s.variety, imu_fault=s.imu_fault if s.with_imu else 0.0)
             for k in range(s.clips)]
 
 

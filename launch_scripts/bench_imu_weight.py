@@ -4,11 +4,13 @@ On held-out synthetic visual-inertial clips (the ablation's protocol: first pose
 velocity), the network + DBA loop runs with w^u = 1 times each ``--scales`` value on every pair, and once with
 the learned w^u. If the pose error hardly changes across orders of magnitude of the weight, the IMU and the
 visual factors do not conflict on those clips, and a learned w^u has nothing there to learn from: stage 3
-would need clips where vision misleads (blur, low texture) or the IMU does. Also reports the learned w^u's
-mean and spread over pairs and iterations. Writes JSON.
+would need clips where vision misleads (blur, low texture) or the IMU does. ``--imu-fault P`` gives each clip
+one faulty IMU pair with probability P (:func:`frontend.train.data.with_imu_fault`, the training option
+``imu_fault``), where the weight should matter. Also reports the learned w^u's mean and spread over pairs
+and iterations, and its final mean on the faulty pairs against the sound ones. Writes JSON.
 
     python launch_scripts/bench_imu_weight.py --weights checkpoints/stage2_320l/last.pt --clips 24 \\
-        --out logs/imu_weight_stage2_320l.json
+        --out logs/imu_weight_stage2_320l.json [--imu-fault 1]
 """
 
 from __future__ import annotations
@@ -28,27 +30,46 @@ from frontend.train.losses import free_pose_translation_error
 from frontend.train.trainer import load_model
 
 
+ORACLE_FAULT_SCALE = 0.01  # the oracle run's default weight on the faulty pair (--oracle-scale)
+
+
+def pair_weights(w_u: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> list[float]:
+    """The IMU weight of each consecutive pair k -> k+1: w^u (E,) of that edge, as the solver reads it."""
+    n = int(max(ii.max(), jj.max())) + 1
+    return [float(w_u[((ii == k) & (jj == k + 1)).nonzero()[0, 0]]) for k in range(n - 1)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--weights", required=True)
     ap.add_argument("--clips", type=int, default=24)
     ap.add_argument("--fm", default="off", choices=("off", "fixed", "schedule", "learned"))
     ap.add_argument("--scales", default="0.01,0.1,1,10", help="comma-separated multiples of w^u = 1")
+    ap.add_argument("--imu-fault", type=float, default=0.0, help="probability of a faulty IMU pair per clip")
+    ap.add_argument("--oracle-scale", type=float, default=ORACLE_FAULT_SCALE,
+                    help="--imu-fault: the weight of the faulty pair in the oracle run (the others at 1)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scales = [float(x) for x in args.scales.split(",")]
     model, ck = load_model(args.weights)
-    s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=args.fm, imu_mode="learned")
+    s = settings_for_checkpoint(ck, clips=args.clips, fm_mode=args.fm, imu_mode="learned", imu_fault=args.imu_fault)
     clips = synthetic_clips(s)
     runs = [(f"fixed_x{k:g}", "fixed", k) for k in scales] + [("learned", "learned", 1.0)]
+    if args.imu_fault > 0:  # what a w^u that found the faulty pair could reach: that pair down, the rest at 1
+        runs.append((f"oracle_fault_x{args.oracle_scale:g}", "fixed", "oracle"))
     err = {name: [] for name, _, _ in runs}
     rot = {name: [] for name, _, _ in runs}
-    wu_mean, wu_std = [], []
+    wu_mean, wu_std, wu_faulty, wu_sound, fault_pairs = [], [], [], [], []
     with torch.no_grad():
         for c in tqdm(clips, desc="clips"):
+            fault_pairs.append(c.imu_fault_pair)
             for name, mode, k in runs:
+                if k == "oracle":
+                    k = torch.ones(c.G_gt.shape[0] - 1, dtype=torch.float64)
+                    if c.imu_fault_pair is not None:
+                        k[c.imu_fault_pair] = args.oracle_scale
                 res = run_clip(model, c.images, c.intr, c.G0, c.disps0, c.ii, c.jj, s.fixed_poses, s.iters,
                                fm_mode=s.fm_mode, imu=c.imu, imu_mode=mode, vel0=c.vel0, imu_weight_scale=k,
                                settings=DbaSettings(fm_gate_px=s.fm_gate_px))
@@ -58,16 +79,26 @@ def main() -> None:
                     wu = torch.stack([st.w_u for st in res.states])
                     wu_mean.append(float(wu.mean()))
                     wu_std.append(float(wu.std()))
-    rows = [{"run": name, "imu_mode": mode, "weight_scale": k, "pose_err_final": float(np.mean(err[name])),
+                    final = pair_weights(res.states[-1].w_u, c.ii, c.jj)
+                    k = c.imu_fault_pair
+                    wu_faulty.extend([] if k is None else [float(final[k])])
+                    wu_sound.extend(float(w) for j, w in enumerate(final) if j != k)
+    rows = [{"run": name, "imu_mode": mode, "weight_scale": k if k != "oracle" else "faulty pair only", "pose_err_final": float(np.mean(err[name])),
              "pose_err_final_median": float(np.median(err[name])), "rot_err_final_deg": float(np.mean(rot[name])),
              "per_clip_pose_err_final": err[name]} for name, mode, k in runs]
     for r in rows:
         print(f"{r['run']}: pose error {r['pose_err_final']:.4f} m mean, {r['pose_err_final_median']:.4f} m median, "
               f"rotation {r['rot_err_final_deg']:.3f} deg", flush=True)
     print(f"learned w^u: mean {np.mean(wu_mean):.3f}, spread within a clip {np.mean(wu_std):.3f}")
+    faulty = float(np.mean(wu_faulty)) if wu_faulty else None
+    if faulty is not None:
+        print(f"learned w^u at the last iteration: {faulty:.3f} on the {len(wu_faulty)} faulty pairs, "
+              f"{np.mean(wu_sound):.3f} on the sound ones")
     summary = {"weights": args.weights, "step": ck.get("step"), "clips": len(clips), "fm_mode": s.fm_mode,
+               "imu_fault": args.imu_fault, "fault_pairs": fault_pairs,
                "resolution": f"{s.width}x{s.height}", "iters": s.iters, "rows": rows,
-               "learned_wu_mean": float(np.mean(wu_mean)), "learned_wu_spread_within_clip": float(np.mean(wu_std))}
+               "learned_wu_mean": float(np.mean(wu_mean)), "learned_wu_spread_within_clip": float(np.mean(wu_std)),
+               "learned_wu_final_faulty_pairs": faulty, "learned_wu_final_sound_pairs": float(np.mean(wu_sound))}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(summary, indent=2))
 

@@ -18,6 +18,8 @@ class NetConfig:
         corr_levels, corr_radius: correlation pyramid (DROID: 4 levels, radius 3).
         adim: appearance (U-Net) feature channels at full resolution; unet_base: first U-Net width.
         enc_base: first encoder width.
+        imu_weight_min: 0 for the sigmoid w^u head in (0, 2); > 0 for a log-scale head in (imu_weight_min, 2)
+            that can switch a faulty IMU pair off (:func:`frontend.net.update.imu_weight`).
     """
 
     fdim: int = 64
@@ -28,6 +30,12 @@ class NetConfig:
     adim: int = 8
     unet_base: int = 16
     enc_base: int = 32
+    imu_weight_min: float = 0.0
+
+    def __post_init__(self):
+        self.imu_weight_min = float(self.imu_weight_min)  # YAML reads 1e-6 (no dot) as a string
+        if not 0.0 <= self.imu_weight_min < 1.0:
+            raise ValueError(f"imu_weight_min must be in [0, 1) (w^u = 1 must be inside its range), got {self.imu_weight_min}")
 
     @property
     def corr_channels(self) -> int:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -11,6 +13,45 @@ MOTION_CHANNELS = 4
 """Motion input per grid point, as DROID: the induced flow (2) and the residual of the previous targets
 against the induced correspondences (2), which tells the GRU where the solver disagreed with it."""
 IMU_WEIGHT_MAX = 2.0  # w^u in (0, 2): the network may down- or up-weight the preintegration information
+
+
+def imu_weight(logit: torch.Tensor, w_min: float) -> torch.Tensor:
+    """w^u from the head's pooled output ``logit``.
+
+    ``w_min`` = 0: ``IMU_WEIGHT_MAX * sigmoid(logit)``, the original head. ``w_min`` > 0: log-scale,
+    ``log w = a + b tanh(logit)`` spanning (``w_min``, ``IMU_WEIGHT_MAX``). The preintegration information of a
+    frame pair is orders of magnitude above what the images can counter, so a faulty pair stops misleading
+    the solve only near 1e-6 (``launch_scripts/bench_imu_weight.py``); a sigmoid cannot reach that
+    with useful gradients, a log scale can."""
+    if w_min <= 0:
+        return IMU_WEIGHT_MAX * torch.sigmoid(logit)
+    lo, hi = math.log(w_min), math.log(IMU_WEIGHT_MAX)
+    return torch.exp((hi + lo) / 2 + (hi - lo) / 2 * torch.tanh(logit))
+
+
+def neutral_imu_logit(w_min: float) -> float:
+    """The head output at which :func:`imu_weight` is 1 (the preintegration information as it is)."""
+    if w_min <= 0:
+        return -math.log(IMU_WEIGHT_MAX - 1.0)  # sigmoid(x) = 1 / IMU_WEIGHT_MAX
+    lo, hi = math.log(w_min), math.log(IMU_WEIGHT_MAX)
+    return math.atanh(-(hi + lo) / (hi - lo))
+
+
+class ImuWeightConv(nn.Conv2d):
+    """The w^u head's 1x1 convolution (hidden -> 1). In the log-scale mode a fresh head starts neutral (zero
+    weights, the bias at :func:`neutral_imu_logit`: w^u = 1 everywhere), so a stage-3 run that resets it starts
+    from the plain IMU factor rather than from a random weight orders of magnitude off."""
+
+    def __init__(self, hidden: int, w_min: float = 0.0):
+        self.w_min = w_min  # before nn.Conv2d's constructor calls reset_parameters
+        super().__init__(hidden, 1, 1)
+
+    def reset_parameters(self) -> None:
+        super().reset_parameters()
+        if self.w_min > 0:
+            with torch.no_grad():
+                self.weight.zero_()
+                self.bias.fill_(neutral_imu_logit(self.w_min))
 
 
 class ConvGRU(nn.Module):
@@ -62,10 +103,11 @@ class UpdateOperator(nn.Module):
     Inputs per edge (E edges, h x w grid): hidden ``net`` (E,hidden,h,w), context ``inp`` (E,cdim,h,w),
     correlation lookup ``corr`` (E,corr_ch,h,w), ``motion`` (E,4,h,w) (grid pixels, see
     :func:`frontend.clip_solver.motion_input`).
-    Outputs: net, delta (E,2,h,w) flow revision, w_r (E,2,h,w), w_f (E,1,h,w) in (0,1), w_u (E,) in (0,2).
+    Outputs: net, delta (E,2,h,w) flow revision, w_r (E,2,h,w), w_f (E,1,h,w) in (0,1), w_u (E,) in
+    (``imu_weight_min``, 2) (:func:`imu_weight`).
     """
 
-    def __init__(self, hidden: int, cdim: int, corr_ch: int):
+    def __init__(self, hidden: int, cdim: int, corr_ch: int, imu_weight_min: float = 0.0):
         super().__init__()
         self.corr_enc = nn.Sequential(nn.Conv2d(corr_ch, 96, 1), nn.ReLU(), nn.Conv2d(96, 64, 3, padding=1),
                                       nn.ReLU())
@@ -75,7 +117,8 @@ class UpdateOperator(nn.Module):
         self.delta = _head(hidden, 2)
         self.w_r = _head(hidden, 2)
         self.w_f = _head(hidden, 1)
-        self.w_u = nn.Conv2d(hidden, 1, 1)
+        self.imu_weight_min = imu_weight_min
+        self.w_u = ImuWeightConv(hidden, imu_weight_min)
 
     def static_terms(self, inp: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The context's share of the GRU convolutions, the same at every iteration (pass to forward)."""
@@ -92,7 +135,7 @@ class UpdateOperator(nn.Module):
         delta = self.delta(net)
         w_r = torch.sigmoid(self.w_r(net))
         w_f = torch.sigmoid(self.w_f(net))
-        w_u = IMU_WEIGHT_MAX * torch.sigmoid(F.adaptive_avg_pool2d(self.w_u(net), 1)).reshape(-1)
+        w_u = imu_weight(F.adaptive_avg_pool2d(self.w_u(net), 1).reshape(-1), self.imu_weight_min)
         return net, delta, w_r, w_f, w_u
 
 

@@ -26,6 +26,13 @@ the ones a choice was made on."""
 BIAS_PRIOR_GYRO = 0.01  # rad/s: prior std of the biases in visual-inertial clips (calibrated IMU)
 BIAS_PRIOR_ACCEL = 0.1  # m/s^2
 TRAIN_SEED_START = 0
+IMU_FAULT_SEED_OFFSET = 1 << 42  # the IMU-fault draw's generator seed = clip seed + this (clip seeds stay far below)
+IMU_FAULT_GYRO = (0.05, 0.2)  # rad/s: the faulty pair's gyro offset magnitude, drawn uniformly
+IMU_FAULT_ACCEL = (0.5, 2.0)  # m/s^2: its accelerometer offset magnitude
+"""A transient IMU fault (a vibration burst, a saturated or glitched stretch of samples): a constant offset, in
+a random direction, on every sample of one consecutive-frame pair of a clip. Large against the noise over a
+pair (a 0.05 s pair's preintegrated rotation noise is about 4e-5 rad), small against the motion, so the
+fault shows only as a disagreement between the IMU and the images: the case a learned w^u is for."""
 
 
 @dataclass
@@ -50,6 +57,7 @@ class ClipTensors:
     imu: "ImuTerms | None" = None
     vel_gt: torch.Tensor | None = None
     vel0: torch.Tensor | None = None
+    imu_fault_pair: int | None = None  # the pair k -> k+1 whose IMU samples carry an injected fault, if any
 
     def to(self, device) -> "ClipTensors":
         """A copy with every tensor (IMU terms included) on ``device``."""
@@ -113,14 +121,41 @@ def add_imu_terms(ct: ClipTensors, times: np.ndarray, T_wc0: np.ndarray, T_bc: n
     return ct
 
 
+def with_imu_fault(imu, times: np.ndarray, rng: np.random.Generator):
+    """(a copy of ``imu`` with a fault on one random pair of consecutive frame ``times``, that pair's index k).
+
+    Every sample the pair integrates gets the same gyro and accelerometer offset, each in a random
+    direction with a magnitude drawn from ``IMU_FAULT_GYRO`` / ``IMU_FAULT_ACCEL``. ``imu`` is left as it is."""
+    from dataclasses import replace
+
+    k = int(rng.integers(len(times) - 1))
+    # the samples that pair k integrates (a sample holds until the next one, frontend.imu_torch.preintegrate):
+    # from the last one at or before times[k] up to, not including, times[k+1]
+    before = imu.t[imu.t <= times[k]]
+    start = before[-1] if len(before) else -np.inf
+    inside = (imu.t >= start) & (imu.t < times[k + 1])
+
+    def offset(bounds):
+        d = rng.normal(size=3)
+        return rng.uniform(*bounds) * d / np.linalg.norm(d)
+
+    gyro, accel = imu.gyro.copy(), imu.accel.copy()
+    gyro[inside] += offset(IMU_FAULT_GYRO)
+    accel[inside] += offset(IMU_FAULT_ACCEL)
+    return replace(imu, gyro=gyro, accel=accel), k
+
+
 def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
                    n_fixed: int = 2, with_imu: bool = False,
                    flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard",
-                   brightness_range: tuple[float, float] | None = None) -> ClipTensors:
+                   brightness_range: tuple[float, float] | None = None, imu_fault: float = 0.0) -> ClipTensors:
     """A synthetic clip from world ``seed`` of the family ``variety`` (with IMU terms for visual-inertial
     stages if asked), its frames spaced for a mean consecutive flow drawn from ``flow_range`` (grid px) and
     its exposure set for a mean brightness drawn from ``brightness_range`` (None: as rendered;
-    :func:`random_clip`)."""
+    :func:`random_clip`). ``imu_fault`` in [0, 1]: the probability that one pair's IMU samples carry a fault
+    (:func:`with_imu_fault`, drawn from the seed: the same seed gives the same fault)."""
+    if not 0.0 <= imu_fault <= 1.0:
+        raise ValueError(f"imu_fault is a probability in [0, 1], got {imu_fault}")
     c = random_clip(seed, n_frames=n_frames, width=width, height=height, flow_range=flow_range, variety=variety,
                     brightness_range=brightness_range)
     ct = make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
@@ -128,5 +163,10 @@ def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_r
         from dvi_common.data.types import EUROC_IMU_NOISE
         from dvi_common.synth.imu import GRAVITY_W
 
-        add_imu_terms(ct, c.times, c.T_wc[0], c.T_bc, c.imu, EUROC_IMU_NOISE, c.velocities, GRAVITY_W)
+        imu = c.imu
+        if imu_fault > 0:
+            rng = np.random.default_rng(seed + IMU_FAULT_SEED_OFFSET)
+            if rng.random() < imu_fault:
+                imu, ct.imu_fault_pair = with_imu_fault(imu, c.times, rng)
+        add_imu_terms(ct, c.times, c.T_wc[0], c.T_bc, imu, EUROC_IMU_NOISE, c.velocities, GRAVITY_W)
     return ct

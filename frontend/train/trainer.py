@@ -68,6 +68,7 @@ class TrainConfig:
     flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX  # clips' mean consecutive flow, grid px (drawn per clip)
     world_variety: str = "standard"  # synthetic training worlds: standard | wide (dvi_common.synth.generator.WORLD_VARIETIES)
     brightness_range: tuple[float, float] | None = None  # synthetic clips' mean brightness (grey / 255), drawn per clip; None: as rendered (about 0.25)
+    imu_fault: float = 0.0  # stage 3, synthetic clips: probability of a faulty IMU pair per clip (frontend.train.data.with_imu_fault)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
@@ -98,6 +99,8 @@ class TrainConfig:
             if problem:
                 raise ValueError(problem)
             self.brightness_range = tuple(float(v) for v in self.brightness_range)
+        if not 0.0 <= self.imu_fault <= 1.0:
+            raise ValueError(f"imu_fault is a probability in [0, 1], got {self.imu_fault}")
 
 
 WARMUP_FRACTION = 0.01
@@ -259,12 +262,13 @@ class Trainer:
             saved = {**saved, "flow_range": tuple(saved.get("flow_range", CLIP_MEAN_FLOW_GRID_PX)),
                      "world_variety": saved.get("world_variety", "standard"),  # so did those before world_variety
                      "brightness_range": (None if saved.get("brightness_range") is None  # ... and brightness_range
-                                          else tuple(saved["brightness_range"]))}
+                                          else tuple(saved["brightness_range"])),
+                     "imu_fault": saved.get("imu_fault", 0.0)}  # ... and imu_fault
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
-                        "appearance_only", "flow_range", "world_variety", "brightness_range"):  # what the run trains on: a resume keeps it
+                        "appearance_only", "flow_range", "world_variety", "brightness_range", "imu_fault"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -283,6 +287,8 @@ class Trainer:
             raise ValueError("appearance_only trains stage 2's U-Net: use it with --stage 2")
         if train_cfg.world_variety != "standard" and train_cfg.data != "synthetic":
             raise ValueError("world_variety shapes synthetic worlds; training on --data draws recorded clips")
+        if train_cfg.imu_fault > 0 and (train_cfg.stage != 3 or train_cfg.data != "synthetic"):
+            raise ValueError("imu_fault corrupts the IMU of synthetic visual-inertial clips: stage 3 on synthetic data only")
         if train_cfg.brightness_range is not None and train_cfg.data != "synthetic":
             raise ValueError("brightness_range sets synthetic clips' exposure; training on --data draws recorded clips")
         if train_cfg.trainable_from and not train_cfg.init_from:
@@ -442,7 +448,7 @@ class Trainer:
         else:
             clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
                                   with_imu=vi, flow_range=c.flow_range, variety=c.world_variety,
-                                  brightness_range=c.brightness_range)
+                                  brightness_range=c.brightness_range, imu_fault=c.imu_fault if vi else 0.0)
         clip = clip.to(self.device)
         self.model.train()
         t_forward = self._clock()
