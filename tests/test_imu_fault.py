@@ -101,3 +101,31 @@ def test_train_cli_sets_a_net_option_and_the_checkpoint_keeps_it(tmp_path):
     r = subprocess.run(base + ["--stage", "1", "--out", str(tmp_path / "bad"), "--net-set", "imu_weight_min=2"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode != 0 and "imu_weight_min" in r.stderr
+
+
+def test_the_residual_input_starts_silent_and_then_lowers_w_u_where_the_targets_disagree():
+    from frontend.net.update import load_weights
+
+    cfg = NetConfig(**{**TINY_NET.__dict__, "imu_weight_min": 1e-6, "imu_weight_residual": True})
+    torch.manual_seed(0)
+    plain = DVINet(NetConfig(**{**TINY_NET.__dict__, "imu_weight_min": 1e-6}))
+    with_res = DVINet(cfg)
+    load_weights(with_res, plain.state_dict())  # a checkpoint from before the option: the new factor stays 0
+    assert float(with_res.update.w_u_residual) == 0.0
+    E, h, w = 2, 4, 5
+    net = torch.randn(E, TINY_NET.hidden, h, w)
+    inp = torch.randn(E, TINY_NET.cdim, h, w)
+    corr = torch.randn(E, TINY_NET.corr_channels, h, w)
+    motion = torch.zeros(E, 4, h, w)
+    motion[1, 2] = 3.0  # edge 1: the previous targets 3 grid px off the solver's correspondences
+    with torch.no_grad():
+        a = plain.update(net, inp, corr, motion)[4]
+        b = with_res.update(net, inp, corr, motion)[4]
+        assert torch.equal(a, b)
+        with_res.update.w_u_residual.fill_(-1.0)
+        c = with_res.update(net, inp, corr, motion)[4]
+    assert float(c[0]) == pytest.approx(float(a[0]), rel=1e-6)  # no residual: unchanged
+    assert float(c[1]) < 0.5 * float(a[1])
+    broken = {k: v for k, v in plain.state_dict().items() if k != "update.delta.0.weight"}
+    with pytest.raises(RuntimeError, match="missing"):
+        load_weights(with_res, broken)

@@ -20,6 +20,8 @@ class NetConfig:
         enc_base: first encoder width.
         imu_weight_min: 0 for the sigmoid w^u head in (0, 2); > 0 for a log-scale head in (imu_weight_min, 2)
             that can switch a faulty IMU pair off (:func:`frontend.net.update.imu_weight`).
+        imu_weight_residual: add the edge's mean target residual to the w^u logit (one learned factor,
+            starting at 0; :class:`frontend.net.update.UpdateOperator`).
     """
 
     fdim: int = 64
@@ -31,6 +33,7 @@ class NetConfig:
     unet_base: int = 16
     enc_base: int = 32
     imu_weight_min: float = 0.0
+    imu_weight_residual: bool = False
 
     def __post_init__(self):
         self.imu_weight_min = float(self.imu_weight_min)  # YAML reads 1e-6 (no dot) as a string

@@ -36,7 +36,7 @@ class DVINet(nn.Module):
         self.fnet = Encoder(c.fdim, c.enc_base, norm=True)
         self.cnet = Encoder(c.hidden + c.cdim, c.enc_base, norm=False)
         self.unet = AppearanceUNet(c.adim, c.unet_base)
-        self.update = UpdateOperator(c.hidden, c.cdim, c.corr_channels, c.imu_weight_min)
+        self.update = UpdateOperator(c.hidden, c.cdim, c.corr_channels, c.imu_weight_min, c.imu_weight_residual)
 
     def encode(self, images: torch.Tensor, appearance: bool = True) -> Encoded:
         """Run the encoders once per frame."""

@@ -107,7 +107,8 @@ class UpdateOperator(nn.Module):
     (``imu_weight_min``, 2) (:func:`imu_weight`).
     """
 
-    def __init__(self, hidden: int, cdim: int, corr_ch: int, imu_weight_min: float = 0.0):
+    def __init__(self, hidden: int, cdim: int, corr_ch: int, imu_weight_min: float = 0.0,
+                 imu_weight_residual: bool = False):
         super().__init__()
         self.corr_enc = nn.Sequential(nn.Conv2d(corr_ch, 96, 1), nn.ReLU(), nn.Conv2d(96, 64, 3, padding=1),
                                       nn.ReLU())
@@ -119,6 +120,12 @@ class UpdateOperator(nn.Module):
         self.w_f = _head(hidden, 1)
         self.imu_weight_min = imu_weight_min
         self.w_u = ImuWeightConv(hidden, imu_weight_min)
+        if imu_weight_residual:
+            # one more input to the w^u logit: log(1 + the edge's mean residual of the previous targets against
+            # the solver's correspondences). A faulty IMU pair pins the solve where the images disagree, so its
+            # edge keeps a large residual; the pooled hidden state carries the residual signed, which averages
+            # out. Starts at 0: the head computes what it did without it.
+            self.w_u_residual = nn.Parameter(torch.zeros(1))
 
     def static_terms(self, inp: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The context's share of the GRU convolutions, the same at every iteration (pass to forward)."""
@@ -127,6 +134,7 @@ class UpdateOperator(nn.Module):
     def forward(self, net, inp, corr, motion, static: tuple[torch.Tensor, ...] | None = None):
         """One iteration; ``static`` (from :meth:`static_terms` of this ``inp``) skips recomputing the
         context's share of the GRU."""
+        resd = motion[:, 2:4] if hasattr(self, "w_u_residual") else None
         motion = [self.corr_enc(corr), self.flow_enc(motion)]
         if static is None:
             net = self.gru(net, torch.cat(motion + [inp], 1))
@@ -135,8 +143,24 @@ class UpdateOperator(nn.Module):
         delta = self.delta(net)
         w_r = torch.sigmoid(self.w_r(net))
         w_f = torch.sigmoid(self.w_f(net))
-        w_u = imu_weight(F.adaptive_avg_pool2d(self.w_u(net), 1).reshape(-1), self.imu_weight_min)
+        logit = F.adaptive_avg_pool2d(self.w_u(net), 1).reshape(-1)
+        if resd is not None:
+            logit = logit + self.w_u_residual * torch.log1p(resd.norm(dim=1).mean((1, 2)))
+        w_u = imu_weight(logit, self.imu_weight_min)
         return net, delta, w_r, w_f, w_u
+
+
+OPTIONAL_HEAD_KEYS = ("update.w_u_residual",)
+"""Parameters of optional heads (net options) that a checkpoint trained without them lacks: loading it with
+:func:`load_weights` leaves them at their initial value, at which the head computes what the old one did."""
+
+
+def load_weights(model: nn.Module, state: dict) -> None:
+    """``model.load_state_dict(state)``, strict but for :data:`OPTIONAL_HEAD_KEYS` the state lacks."""
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    bad_missing = [k for k in missing if k not in OPTIONAL_HEAD_KEYS]
+    if bad_missing or unexpected:
+        raise RuntimeError(f"weights do not fit the network: missing {bad_missing}, unexpected {list(unexpected)}")
 
 
 def upgrade_state_dict(state: dict) -> dict:

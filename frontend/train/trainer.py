@@ -30,7 +30,7 @@ from ..evaluate_clips import ClipEvalSettings
 from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.layers import normalise_images
 from ..net.model import DVINet
-from ..net.update import upgrade_state_dict
+from ..net.update import load_weights, upgrade_state_dict
 from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
 from .feature_loss import feature_gn_loss
@@ -305,7 +305,7 @@ class Trainer:
         self.model = DVINet(net_cfg)
         if train_cfg.init_from and not ck_path.is_file():
             prev = torch.load(train_cfg.init_from, map_location="cpu", weights_only=False)
-            self.model.load_state_dict(upgrade_state_dict(checkpoint_weights(prev)))
+            load_weights(self.model, upgrade_state_dict(checkpoint_weights(prev)))  # a new optional head starts fresh
             if train_cfg.trainable_from:
                 overwrite_trainable(self.model, train_cfg.stage, train_cfg.trainable_from)
             if train_cfg.reinit:
