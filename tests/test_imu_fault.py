@@ -129,3 +129,26 @@ def test_the_residual_input_starts_silent_and_then_lowers_w_u_where_the_targets_
     broken = {k: v for k, v in plain.state_dict().items() if k != "update.delta.0.weight"}
     with pytest.raises(RuntimeError, match="missing"):
         load_weights(with_res, broken)
+
+
+def test_onnx_runs_the_log_scale_residual_head_as_torch_does(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from frontend.clip_solver import run_clip
+    from frontend.onnx_runtime import OnnxDVINet, export_onnx
+
+    cfg = NetConfig(**{**TINY_NET.__dict__, "imu_weight_min": 1e-6, "imu_weight_residual": True})
+    torch.manual_seed(0)
+    m = DVINet(cfg).eval()
+    with torch.no_grad():  # a head that is not at its neutral start
+        m.update.w_u.weight.normal_(std=0.5)
+        m.update.w_u_residual.fill_(-0.7)
+    export_onnx(m, tmp_path, 64, 96)
+    om = OnnxDVINet(tmp_path, cfg)
+    vi = synthetic_clip(7, 96, 64, n_frames=3, edge_radius=1, n_fixed=1, with_imu=True, imu_fault=1.0)
+    with torch.no_grad():
+        rt = run_clip(m, vi.images, vi.intr, vi.G0, vi.disps0, vi.ii, vi.jj, 1, 3, imu=vi.imu, imu_mode="learned", vel0=vi.vel0)
+        ro = run_clip(om, vi.images, vi.intr, vi.G0, vi.disps0, vi.ii, vi.jj, 1, 3, imu=vi.imu, imu_mode="learned", vel0=vi.vel0)
+    for a, b in zip(rt.states, ro.states):
+        assert (a.w_u - b.w_u).abs().max() < 1e-4 * max(1.0, float(a.w_u.abs().max()))
+        assert (a.target - b.target).abs().max() < 1e-4
+    assert float(rt.states[-1].w_u.std()) > 0  # the head is really in play
