@@ -152,3 +152,24 @@ def test_onnx_runs_the_log_scale_residual_head_as_torch_does(tmp_path):
         assert (a.w_u - b.w_u).abs().max() < 1e-4 * max(1.0, float(a.w_u.abs().max()))
         assert (a.target - b.target).abs().max() < 1e-4
     assert float(rt.states[-1].w_u.std()) > 0  # the head is really in play
+
+
+def test_stage3_train_all_trains_every_module_with_the_rest_at_a_lower_rate(tmp_path):
+    from frontend.train.trainer import save_checkpoint
+
+    torch.manual_seed(0)
+    prev = tmp_path / "stage2.pt"
+    save_checkpoint(prev, DVINet(TINY_NET), None, None, 0, TINY_NET, TrainConfig(stage=2))
+    cfg = TrainConfig(stage=3, steps=4, width=64, height=48, frames=3, iters=2, edge_radius=1, lr=1e-2,
+                      init_from=str(prev), train_all=True, rest_lr_scale=0.1, imu_fault=1.0)
+    tr = Trainer(tmp_path / "s3", cfg, TINY_NET)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    tr.train_step()
+    after = tr.model.state_dict()
+    assert not torch.equal(before["update.w_u.weight"], after["update.w_u.weight"])
+    frozen_before = [k for k in before if k.startswith(("fnet", "update.gru")) and before[k].is_floating_point()]
+    assert frozen_before and any(not torch.equal(before[k], after[k]) for k in frozen_before)  # nothing is fixed
+    own, rest = tr.opt.param_groups
+    assert len(own["params"]) == 2 and own["lr"] == pytest.approx(10 * rest["lr"])
+    with pytest.raises(ValueError, match="train_all is for stage 3"):
+        Trainer(tmp_path / "s1", TrainConfig(stage=1, train_all=True), TINY_NET)

@@ -68,6 +68,8 @@ class TrainConfig:
     flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX  # clips' mean consecutive flow, grid px (drawn per clip)
     world_variety: str = "standard"  # synthetic training worlds: standard | wide (dvi_common.synth.generator.WORLD_VARIETIES)
     brightness_range: tuple[float, float] | None = None  # synthetic clips' mean brightness (grey / 255), drawn per clip; None: as rendered (about 0.25)
+    train_all: bool = False  # stage 3: every module trains (the issue's "nothing fixed"), the rest at lr * rest_lr_scale
+    rest_lr_scale: float = 0.01  # train_all: the learning rate of the modules other than the stage's own, relative to lr
     imu_fault: float = 0.0  # stage 3, synthetic clips: probability of a faulty IMU pair per clip (frontend.train.data.with_imu_fault)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
@@ -160,16 +162,27 @@ def _flow_range(value) -> tuple[float, float]:
     return lo, hi
 
 
-def set_trainable(model: DVINet, stage: int) -> list[torch.nn.Parameter]:
-    """Freeze everything but the modules trained in ``stage``; return the trainable parameters."""
+def set_trainable(model: DVINet, stage: int, train_all: bool = False) -> list[torch.nn.Parameter]:
+    """Freeze everything but the modules trained in ``stage``; return the trainable parameters. With
+    ``train_all`` nothing is frozen and the stage's own modules come first (:func:`split_stage_params`)."""
     prefixes = STAGE_TRAINABLE[stage]
     params = []
     for name, p in model.named_parameters():
-        on = name.startswith(prefixes)
+        on = train_all or name.startswith(prefixes)
         p.requires_grad_(on)
         if on:
             params.append(p)
     return params
+
+
+def split_stage_params(model: DVINet, stage: int) -> tuple[list[torch.nn.Parameter], list[torch.nn.Parameter]]:
+    """(the parameters of ``stage``'s own modules, every other trainable parameter)."""
+    prefixes = STAGE_TRAINABLE[stage]
+    own, rest = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (own if name.startswith(prefixes) else rest).append(p)
+    return own, rest
 
 
 def overwrite_trainable(model: DVINet, stage: int, path: str | Path) -> list[str]:
@@ -263,12 +276,14 @@ class Trainer:
                      "world_variety": saved.get("world_variety", "standard"),  # so did those before world_variety
                      "brightness_range": (None if saved.get("brightness_range") is None  # ... and brightness_range
                                           else tuple(saved["brightness_range"])),
-                     "imu_fault": saved.get("imu_fault", 0.0)}  # ... and imu_fault
+                     "imu_fault": saved.get("imu_fault", 0.0),  # ... and imu_fault, train_all
+                     "train_all": saved.get("train_all", False), "rest_lr_scale": saved.get("rest_lr_scale", 0.01)}
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
-                        "appearance_only", "flow_range", "world_variety", "brightness_range", "imu_fault"):  # what the run trains on: a resume keeps it
+                        "appearance_only", "flow_range", "world_variety", "brightness_range", "imu_fault",
+                        "train_all", "rest_lr_scale"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -287,6 +302,10 @@ class Trainer:
             raise ValueError("appearance_only trains stage 2's U-Net: use it with --stage 2")
         if train_cfg.world_variety != "standard" and train_cfg.data != "synthetic":
             raise ValueError("world_variety shapes synthetic worlds; training on --data draws recorded clips")
+        if train_cfg.train_all and train_cfg.stage != 3:
+            raise ValueError("train_all is for stage 3 (the visual stages freeze what the stage before trained)")
+        if not train_cfg.rest_lr_scale > 0:
+            raise ValueError(f"rest_lr_scale must be > 0, got {train_cfg.rest_lr_scale}")
         if train_cfg.imu_fault > 0 and (train_cfg.stage != 3 or train_cfg.data != "synthetic"):
             raise ValueError("imu_fault corrupts the IMU of synthetic visual-inertial clips: stage 3 on synthetic data only")
         if train_cfg.brightness_range is not None and train_cfg.data != "synthetic":
@@ -312,7 +331,7 @@ class Trainer:
                 reinitialise(self.model, [p.strip() for p in train_cfg.reinit.split(",") if p.strip()])
         self.model.to(self.device)
         use_fast_layout(self.model, self.device, self.net_dtype)  # before the optimiser takes the parameters
-        params = set_trainable(self.model, train_cfg.stage)
+        params = set_trainable(self.model, train_cfg.stage, train_cfg.train_all)
         self.dist = init_from_env(self.device)
         self.forward = ClipForward(self.model, self._clip_loss)
         if self.dist.enabled:
@@ -320,7 +339,12 @@ class Trainer:
 
             dev_ids = [self.device.index or 0] if self.device.type == "cuda" else None
             self.forward = DistributedDataParallel(self.forward, device_ids=dev_ids, find_unused_parameters=True)
-        self.opt = torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
+        groups = [params]
+        if train_cfg.train_all:
+            own, rest = split_stage_params(self.model, train_cfg.stage)
+            groups = [{"params": own}, {"params": rest, "lr": train_cfg.lr * train_cfg.rest_lr_scale}]
+        self.opt = torch.optim.AdamW(groups if train_cfg.train_all else params, lr=train_cfg.lr,
+                                     weight_decay=train_cfg.weight_decay)
         # the learning rate is a pure function of the step (warm-up, then linear decay to zero at
         # ``steps``), so resuming needs no scheduler state and a changed ``--steps`` is honoured
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, self.cfg.steps))
