@@ -177,6 +177,12 @@ class IterationState:
     valid_start: torch.Tensor
 
 
+def pair_edges(ii: torch.Tensor, jj: torch.Tensor, n: int) -> list[int]:
+    """The index in the edges ``ii -> jj`` (E,) of each consecutive pair k -> k+1 of ``n`` frames: the edge
+    whose w^u weights that pair's IMU factor."""
+    return [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(n - 1)]
+
+
 def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: torch.Tensor,
              disps0: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor, n_fixed: int, iters: int,
              fm_mode: str = "off", fm_base: float = 1.0, dba_steps: int = 2,
@@ -221,7 +227,7 @@ def run_clip(model: DVINet, images: torch.Tensor, intr_full: torch.Tensor, G0: t
         bias = G0.new_zeros(G0.shape[0], 6)
         if imu.bias_prior_mean is not None:  # a known bias (ground truth): start there, as the prior does
             bias = bias + imu.bias_prior_mean.to(G0)
-        pair_edge = [int(((ii == k) & (jj == k + 1)).nonzero()[0]) for k in range(G0.shape[0] - 1)]
+        pair_edge = pair_edges(ii, jj, G0.shape[0])
     settings = settings or DbaSettings()
     intr = grid_intrinsics(intr_full)
     enc = in_precision(net_dtype, images.dtype, model.encode, images, appearance=fm_mode != "off")

@@ -249,12 +249,14 @@ def scaled_turn(G: torch.Tensor, factor: float) -> torch.Tensor:
     return out
 
 
-def _pooled_ratio(terms: list[tuple[float, float]]) -> float | None:
+def pooled_ratio(terms: list[tuple[float, float]]) -> float | None:
+    """sum(num) / sum(den) over (num, den) terms, e.g. :func:`free_pose_rotation_scale_terms`' (None if 0)."""
     den = sum(d for _, d in terms)
     return sum(n for n, _ in terms) / den if den > 0 else None
 
 
-def _median_ratio(terms: list[tuple[float, float]]) -> float | None:
+def median_ratio(terms: list[tuple[float, float]]) -> float | None:
+    """The median of num / den over the terms with den > 0 (None without any)."""
     ratios = [n / d for n, d in terms if d > 0]
     return float(np.median(ratios)) if ratios else None
 
@@ -295,8 +297,8 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
            "rot_err_init_deg": float(np.mean(re0)), "rot_err_final_deg": float(np.mean(re1)),
            "rot_err_final_median_deg": float(np.median(re1)),
            # signed: the turn's magnitude along the true axis, pooled over clips (1: unbiased, < 1: under-turns)
-           "rot_scale_init": _pooled_ratio(sc0), "rot_scale_final": _pooled_ratio(sc1),
-           "rot_scale_final_median": _median_ratio(sc1),
+           "rot_scale_init": pooled_ratio(sc0), "rot_scale_final": pooled_ratio(sc1),
+           "rot_scale_final_median": median_ratio(sc1),
            # the loop's convergence: mean / median over clips after each iteration
            "pose_err_per_iter": np.mean(curves, 0).round(5).tolist(),
            "pose_err_per_iter_median": np.median(curves, 0).round(5).tolist()}

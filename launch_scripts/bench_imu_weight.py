@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from frontend.clip_solver import run_clip
+from frontend.clip_solver import pair_edges, run_clip
 from frontend.dba import DbaSettings
 from frontend.evaluate_clips import free_pose_rotation_error_deg, settings_for_checkpoint, synthetic_clips
 from frontend.train.losses import free_pose_translation_error
@@ -31,12 +31,6 @@ from frontend.train.trainer import load_model
 
 
 ORACLE_FAULT_SCALE = 0.01  # the oracle run's default weight on the faulty pair (--oracle-scale)
-
-
-def pair_weights(w_u: torch.Tensor, ii: torch.Tensor, jj: torch.Tensor) -> list[float]:
-    """The IMU weight of each consecutive pair k -> k+1: w^u (E,) of that edge, as the solver reads it."""
-    n = int(max(ii.max(), jj.max())) + 1
-    return [float(w_u[((ii == k) & (jj == k + 1)).nonzero()[0, 0]]) for k in range(n - 1)]
 
 
 def main() -> None:
@@ -79,7 +73,7 @@ def main() -> None:
                     wu = torch.stack([st.w_u for st in res.states])
                     wu_mean.append(float(wu.mean()))
                     wu_std.append(float(wu.std()))
-                    final = pair_weights(res.states[-1].w_u, c.ii, c.jj)
+                    final = [float(res.states[-1].w_u[e]) for e in pair_edges(c.ii, c.jj, c.G_gt.shape[0])]
                     k = c.imu_fault_pair
                     wu_faulty.extend([] if k is None else [float(final[k])])
                     wu_sound.extend(float(w) for j, w in enumerate(final) if j != k)

@@ -29,8 +29,8 @@ from tqdm import tqdm
 
 from frontend.clip_solver import grid_intrinsics, run_clip
 from frontend.dba import DbaSettings
-from frontend.evaluate_clips import (dataset_clips, free_pose_rotation_scale_terms, scaled_turn, settings_for_checkpoint,
-                                     synthetic_clips)
+from frontend.evaluate_clips import (dataset_clips, free_pose_rotation_scale_terms, median_ratio, pooled_ratio,
+                                     scaled_turn, settings_for_checkpoint, synthetic_clips)
 from frontend.projective import coords_grid, projective_transform
 from frontend.train.losses import free_pose_translation_error
 from frontend.train.trainer import load_model
@@ -48,10 +48,6 @@ def rotation_flow(G: torch.Tensor, disps: torch.Tensor, intr: torch.Tensor, ii, 
 def component_along(err: torch.Tensor, field: torch.Tensor, weight: torch.Tensor) -> tuple[float, float]:
     """(sum w err.field, sum w field.field) over all points: their ratio is err's weighted share of field."""
     return float((weight * err * field).sum()), float((weight * field * field).sum())
-
-
-def _ratio(terms: list[tuple[float, float]]) -> float:
-    return sum(n for n, _ in terms) / sum(d for _, d in terms)
 
 
 def main() -> None:
@@ -104,10 +100,10 @@ def main() -> None:
     summary = {"weights": args.weights, "step": ck.get("step"), "dataset": args.dataset or "synthetic (held out)",
                "clips": len(clips), "resolution": f"{s.width}x{s.height}", "frame_step": s.frame_step if args.dataset else None,
                "fm_mode": s.fm_mode, "iters": s.iters,
-               "rot_scale_final_pooled": {k: _ratio(v) for k, v in scale.items()},
-               "rot_scale_final_median": {k: float(np.median([n / d for n, d in v if d > 0])) for k, v in scale.items()},
-               "alpha_target_pooled": _ratio(alpha_t) if alpha_t else None,
-               "alpha_state_pooled": _ratio(alpha_s) if alpha_s else None,
+               "rot_scale_final_pooled": {k: pooled_ratio(v) for k, v in scale.items()},
+               "rot_scale_final_median": {k: median_ratio(v) for k, v in scale.items()},
+               "alpha_target_pooled": pooled_ratio(alpha_t),
+               "alpha_state_pooled": pooled_ratio(alpha_s),
                "per_clip": per_clip}
     for k in starts:
         print(f"{k}: rotation scale {summary['rot_scale_final_pooled'][k]:.4f} pooled, "

@@ -339,12 +339,11 @@ class Trainer:
 
             dev_ids = [self.device.index or 0] if self.device.type == "cuda" else None
             self.forward = DistributedDataParallel(self.forward, device_ids=dev_ids, find_unused_parameters=True)
-        groups = [params]
+        groups = params
         if train_cfg.train_all:
             own, rest = split_stage_params(self.model, train_cfg.stage)
             groups = [{"params": own}, {"params": rest, "lr": train_cfg.lr * train_cfg.rest_lr_scale}]
-        self.opt = torch.optim.AdamW(groups if train_cfg.train_all else params, lr=train_cfg.lr,
-                                     weight_decay=train_cfg.weight_decay)
+        self.opt = torch.optim.AdamW(groups, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
         # the learning rate is a pure function of the step (warm-up, then linear decay to zero at
         # ``steps``), so resuming needs no scheduler state and a changed ``--steps`` is honoured
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, self.cfg.steps))
