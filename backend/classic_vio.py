@@ -238,6 +238,7 @@ class ClassicVioBackend:
         self._quiet_from: float | None = None  # start of the current run of still-looking keyframe pairs
         self._gyro_cache: dict[tuple[float, float], np.ndarray] = {}
         self._poses: dict[int, np.ndarray] = {}
+        self._first_gyro_bias_sigma = np.full(3, self.config.prior_gyro_bias_sigma)  # set at initialisation
 
     # ------------------------------------------------------------------------------ public API
     def add_imu(self, t: float, gyro, accel) -> list[FrameEstimate]:
@@ -335,6 +336,7 @@ class ClassicVioBackend:
                 buf.pop(0)
             return
         self.initialised_by = how
+        self._first_gyro_bias_sigma = self._gyro_bias_prior_sigma(init)
         log.info("initialised (%s) with %d keyframes", how, len(buf))
         self._init_buffer, self._gyro_cache = [], {}
         bias = make_bias(init.gyro_bias, init.accel_bias)
@@ -345,6 +347,18 @@ class ClassicVioBackend:
             self._add_keyframe(p, st, static=how == "static")
             s = self._state(self._keyframes[-1].k)
             self._frames.append(FrameEstimate(p.frame_index, p.t, state_T_wb(s), s.velocity(), True))
+
+    def _gyro_bias_prior_sigma(self, init: ViInitResult) -> np.ndarray:
+        """(3,) sigma of the first state's gyro-bias prior: the configured one, or the alignment's own
+        standard deviation where that is larger. A prior tighter than the estimate locked in the bias of
+        a noisy mono SfM (0.08 rad/s off on a fast synthetic start) for the whole run."""
+        sigma = np.full(3, self.config.prior_gyro_bias_sigma)
+        if init.gyro_bias_std is not None:
+            sigma = np.maximum(sigma, np.asarray(init.gyro_bias_std, float))
+            if np.any(sigma > self.config.prior_gyro_bias_sigma):
+                log.info("initial gyro bias %s +- %s rad/s (alignment)", np.round(init.gyro_bias, 4),
+                         np.round(sigma, 4))
+        return sigma
 
     def _refine_initial_states(self, buf, states):
         """Joint visual-inertial refinement of the aligned states by batch LM over all buffered
@@ -437,7 +451,7 @@ class ClassicVioBackend:
         else:
             state, bias = init
             vsig = cfg.prior_vel_sigma_static if static else cfg.prior_vel_sigma
-            bsig = np.r_[np.full(3, cfg.prior_accel_bias_sigma), np.full(3, cfg.prior_gyro_bias_sigma)]
+            bsig = np.r_[np.full(3, cfg.prior_accel_bias_sigma), self._first_gyro_bias_sigma]
             factors[self._handle()] = pose_prior(X(k), state.pose(), cfg.prior_rot_sigma, cfg.prior_pos_sigma,
                                                  cfg.prior_yaw_sigma)
             factors[self._handle()] = gtsam.PriorFactorVector(V(k), state.velocity(),

@@ -245,6 +245,21 @@ def _pieces(imu: ImuData, t0: float, t1: float, nominal_dt: float | None):
     return starts, ends, gap, nominal_dt
 
 
+def _through(imu: ImuData, t1: float) -> ImuData:
+    """The samples up to the first one at or after ``t1``.
+
+    Later samples would shift the interpolation stencil of the last piece, so a streaming backend that has
+    read further ahead (processes mode: the IMU arrives before the frame's features) would integrate a
+    slightly different interval than one that has not (sequential mode), and a sensitive run amplifies that
+    to centimetres. Cutting here makes the result independent of how far the stream has been read.
+    """
+    end = int(np.searchsorted(imu.t, t1, side="left")) + 1
+    if end >= len(imu):
+        return imu
+    t_end = float(imu.t[end - 1])
+    return ImuData(imu.t[:end], imu.gyro[:end], imu.accel[:end], [g for g in imu.gaps if g[0] < t_end])
+
+
 def preintegrate(imu: ImuData, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias | None,
                  params: gtsam.PreintegrationCombinedParams,
                  nominal_dt: float | None = None) -> gtsam.PreintegratedCombinedMeasurements:
@@ -269,6 +284,7 @@ def preintegrate(imu: ImuData, t0: float, t1: float, bias: gtsam.imuBias.Constan
         raise ValueError(f"preintegrate: IMU covers [{imu.t[0]:.6f}, {imu.t[-1]:.6f}], "
                          f"asked for [{t0:.6f}, {t1:.6f}]")
     bias = bias if bias is not None else gtsam.imuBias.ConstantBias()
+    imu = _through(imu, t1)
     starts, ends, gap, dt_nom = _pieces(imu, t0, t1, nominal_dt)
 
     if gap.any():

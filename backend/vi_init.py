@@ -61,6 +61,8 @@ class ViInitResult:
         R_wv: (3,3) world-from-visual rotation; body positions are ``R_wv (p_vb - p_vb[0])`` with
             ``p_vb = s p_vc - R_vb p_bc``.
         scale_std: standard deviation of ``scale`` from the least-squares residual (0 when not estimated).
+        gyro_bias_std: (3,) standard deviation of ``gyro_bias`` (rad/s) from the alignment's rotation fit;
+            None where the bias comes from a static start's mean rate.
     """
 
     times: np.ndarray
@@ -72,6 +74,7 @@ class ViInitResult:
     gravity_v: np.ndarray
     R_wv: np.ndarray
     scale_std: float = 0.0
+    gyro_bias_std: np.ndarray | None = None
 
 
 @dataclass
@@ -119,6 +122,16 @@ def rotation_bias_jacobian(pim: gtsam.PreintegratedCombinedMeasurements) -> np.n
     return J
 
 
+def _gyro_bias_system(times, R_vb, imu, params, bg) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked (3(K-1),3) Jacobian and residuals Log(dR_k,k+1(bg)^T R_vb_k^T R_vb_k+1) at bias ``bg``."""
+    A, r = [], []
+    for k in range(len(times) - 1):
+        pim = preintegrate(imu, times[k], times[k + 1], make_bias(bg), params)
+        A.append(rotation_bias_jacobian(pim))
+        r.append(_rot_log(pim.deltaRij().matrix().T @ R_vb[k].T @ R_vb[k + 1]))
+    return np.concatenate(A), np.concatenate(r)
+
+
 def estimate_gyro_bias(times: np.ndarray, R_vb: np.ndarray, imu: ImuData,
                        params: gtsam.PreintegrationCombinedParams,
                        gyro_bias0: np.ndarray | None = None) -> np.ndarray:
@@ -126,16 +139,27 @@ def estimate_gyro_bias(times: np.ndarray, R_vb: np.ndarray, imu: ImuData,
 
     Minimises sum_k |Log(dR_k,k+1(bg)^T R_vb_k^T R_vb_k+1)|^2 (linearised, iterated).
     """
+    return estimate_gyro_bias_with_std(times, R_vb, imu, params, gyro_bias0)[0]
+
+
+def estimate_gyro_bias_with_std(times: np.ndarray, R_vb: np.ndarray, imu: ImuData,
+                                params: gtsam.PreintegrationCombinedParams,
+                                gyro_bias0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`estimate_gyro_bias` and the per-axis standard deviation (3,) rad/s of the estimate.
+
+    The deviation is the least-squares one, with the rotations' noise taken from the fit's own residual:
+    with the visual attitudes of a mono SfM on fast motion it reached 0.04 rad/s, against the 0.005 rad/s a
+    window might assume after an alignment (and the estimate was off by up to 0.1 rad/s).
+    """
     bg = np.zeros(3) if gyro_bias0 is None else np.asarray(gyro_bias0, float).copy()
     for _ in range(GYRO_BIAS_ITERATIONS):
-        A, r = [], []
-        for k in range(len(times) - 1):
-            pim = preintegrate(imu, times[k], times[k + 1], make_bias(bg), params)
-            dR = pim.deltaRij().matrix()
-            A.append(rotation_bias_jacobian(pim))
-            r.append(_rot_log(dR.T @ R_vb[k].T @ R_vb[k + 1]))
-        bg = bg + np.linalg.lstsq(np.concatenate(A), np.concatenate(r), rcond=None)[0]
-    return bg
+        A, r = _gyro_bias_system(times, R_vb, imu, params, bg)
+        bg = bg + np.linalg.lstsq(A, r, rcond=None)[0]
+    A, r = _gyro_bias_system(times, R_vb, imu, params, bg)
+    dof = max(len(r) - 3, 1)
+    sigma2 = float(r @ r) / dof
+    cov = sigma2 * np.linalg.pinv(A.T @ A)
+    return bg, np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
 def _tangent_basis(n: np.ndarray) -> np.ndarray:
@@ -257,7 +281,7 @@ def align_visual_inertial(times: np.ndarray, T_vc: np.ndarray, T_bc: np.ndarray,
     R_vb = T_vc[:, :3, :3] @ R_bc.T
     p_vc = T_vc[:, :3, 3]
 
-    bg = estimate_gyro_bias(times, R_vb, imu, params)
+    bg, bg_std = estimate_gyro_bias_with_std(times, R_vb, imu, params)
     vel_pims = [preintegrate(imu, times[k], times[k + 1], make_bias(bg), params) for k in range(len(times) - 1)]
     pos_pairs = _pairs(times, position_span_s)
     pos_pims = [preintegrate(imu, times[i], times[j], make_bias(bg), params) for i, j in pos_pairs]
@@ -279,7 +303,7 @@ def align_visual_inertial(times: np.ndarray, T_vc: np.ndarray, T_bc: np.ndarray,
     p_vb = s * p_vc - np.einsum("kij,j->ki", R_vb, p_bc)
     R_wb = np.einsum("ij,kjl->kil", R_wv, R_vb)
     p_wb = (p_vb - p_vb[0]) @ R_wv.T
-    return ViInitResult(times, make_T(R_wb, p_wb), v @ R_wv.T, bg, np.zeros(3), s, g, R_wv, s_std)
+    return ViInitResult(times, make_T(R_wb, p_wb), v @ R_wv.T, bg, np.zeros(3), s, g, R_wv, s_std, bg_std)
 
 
 # ------------------------------------------------------------------------------------- static start

@@ -83,6 +83,20 @@ def test_preintegration_is_exact_over_split_intervals(fast_world):
     assert np.linalg.norm(whole.velocity() - split.velocity()) < 1e-4
 
 
+def test_preintegration_ignores_samples_after_the_interval(fast_world):
+    """A buffer read further ahead integrates [t0, t1] bit for bit as one that stops at t1 (streaming
+    backends see both, depending on when the IMU arrives)."""
+    imu, _, _ = fast_world.imu(noisy=True)
+    params = preintegration_params(EUROC_IMU_NOISE)
+    for t0, t1 in ((imu.t[40], imu.t[140]), (imu.t[40] + 0.0013, imu.t[140] + 0.0021)):
+        short = _sub(imu, imu.t <= imu.t[np.searchsorted(imu.t, t1)])  # through the first sample >= t1
+        a = preintegrate(short, t0, t1, make_bias(), params)
+        b = preintegrate(imu, t0, t1, make_bias(), params)
+        assert np.array_equal(a.deltaRij().matrix(), b.deltaRij().matrix())
+        assert np.array_equal(a.deltaPij(), b.deltaPij()) and np.array_equal(a.deltaVij(), b.deltaVij())
+        assert np.array_equal(a.preintMeasCov(), b.preintMeasCov())
+
+
 def test_imu_gap_is_bridged_with_larger_covariance(fast_world, caplog):
     imu, _, _ = fast_world.imu(noisy=True)
     params = preintegration_params(EUROC_IMU_NOISE)

@@ -35,6 +35,11 @@ WINDOW = 10
 RUN_S = 20.0
 ATE_SEED = 5  # seeds 0, 3, 5, 9 give 1-2 cm for all four; see the module docstring for seed 11
 SHORT_RUN_S = 8.0
+STREAM_ORDER_RUN_S = SHORT_RUN_S  # long enough to initialise and slide the window
+IMU_LEAD_S = 0.05  # ten samples at 200 Hz
+INIT_BIAS_ERROR = np.array([0.0, 0.03, -0.04])  # rad/s, 0.05 in all
+INIT_BIAS_STD = 0.03  # rad/s, what the alignment would report for it
+INIT_BIAS_RECOVERED = 0.01  # rad/s
 ATE_STEREO_M = 0.05
 ATE_MONO_M = 0.10
 START_S = START_TIME_NS * 1e-9
@@ -129,8 +134,10 @@ class StillThenMove:
         return self.traj.angular_velocity_body(phi) * d1[..., None]
 
 
-def run_backend(world: SyntheticWorld, sensors: str, solver: str, seed: int, imu_drop=None):
-    """Feed IMU and simulated tracks in time order; returns the backend and the ground truth."""
+def run_backend(world: SyntheticWorld, sensors: str, solver: str, seed: int, imu_drop=None,
+                imu_lead_s: float = 0.0):
+    """Feed IMU and simulated tracks in time order (the IMU ``imu_lead_s`` ahead of each frame, as a
+    process that receives it before the frame's tracks); returns the backend and the ground truth."""
     imu, _, _ = world.imu()
     keep = np.ones(len(imu), bool) if imu_drop is None else ~imu_drop(imu.t)
     t_imu, gyro, acc = imu.t[keep], imu.gyro[keep], imu.accel[keep]
@@ -138,7 +145,7 @@ def run_backend(world: SyntheticWorld, sensors: str, solver: str, seed: int, imu
     be = ClassicVioBackend(world.cameras, EUROC_IMU_NOISE, solver=solver, window=WINDOW, sensors=sensors)
     j = 0
     for p in simulate_tracks(world, times, sensors == "stereo-imu", seed):
-        while j < len(t_imu) and t_imu[j] <= p.t:
+        while j < len(t_imu) and t_imu[j] <= p.t + imu_lead_s:
             be.add_imu(t_imu[j], gyro[j], acc[j])
             j += 1
         be.add_frame(p)
@@ -166,6 +173,43 @@ def test_ate_on_ideal_tracks(sensors, solver, limit):
     st = be.estimate()
     assert st.T_wb.shape == (WINDOW, 4, 4) and st.velocities.shape == (WINDOW, 3)
     assert np.all(np.diff(st.frame_indices) > 0)
+
+
+def test_estimates_do_not_depend_on_how_far_ahead_the_imu_arrived():
+    """Processes mode hands the backend IMU samples past a frame before its tracks; sequential mode does
+    not. Both must give the same estimates (they once differed by centimetres on a fast sequence)."""
+    seed = ATE_SEED
+    world = _world(seed, STREAM_ORDER_RUN_S)
+    ahead, _ = run_backend(world, "mono-imu", "lm", seed, imu_lead_s=IMU_LEAD_S)
+    in_step, _ = run_backend(world, "mono-imu", "lm", seed)
+    a, b = ahead.keyframe_trajectory(), in_step.keyframe_trajectory()
+    assert len(a) > 0 and np.array_equal(a.t, b.t)
+    assert np.array_equal(a.T, b.T)
+
+
+def test_a_poorly_determined_initial_gyro_bias_is_corrected(monkeypatch):
+    """The alignment's gyro bias comes with its standard deviation, and the first state's bias prior is no
+    tighter than that. An estimate 0.05 rad/s off (as a noisy mono SfM gave on a fast start) that reports
+    its 0.03 rad/s uncertainty is then corrected by the window instead of being held for the whole run."""
+    import backend.vi_init as vi_init
+
+    seed = ATE_SEED
+    world = _world(seed, SHORT_RUN_S)
+    _, bg_true, _ = world.imu()
+    honest = vi_init.estimate_gyro_bias_with_std
+
+    def off(*args, **kwargs):
+        bg, _ = honest(*args, **kwargs)
+        return bg + INIT_BIAS_ERROR, np.full(3, INIT_BIAS_STD)
+
+    monkeypatch.setattr(vi_init, "estimate_gyro_bias_with_std", off)
+    be, _ = run_backend(world, "mono-imu", "lm", seed)
+    assert be.initialised_by == "alignment"
+    kf = be.keyframe_trajectory()
+    err_first = np.linalg.norm(kf.gyro_bias[0] - bg_true[0])
+    err_last = np.linalg.norm(kf.gyro_bias[-1] - bg_true[-1])
+    print(f"gyro bias error: {err_first:.4f} rad/s at the first keyframe, {err_last:.4f} at the last")
+    assert err_last < INIT_BIAS_RECOVERED
 
 
 @pytest.mark.parametrize("sensors,solver", [("stereo-imu", "isam2"), ("mono-imu", "lm")])

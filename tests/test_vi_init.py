@@ -14,7 +14,9 @@ from dvi_common.data.types import EUROC_IMU_NOISE
 from dvi_common.geometry import interpolate_poses, make_T
 from dvi_common.synth.generator import SynthConfig, SyntheticWorld
 
-from backend.vi_init import InitialisationError, align_visual_inertial, is_static, static_init
+from backend.imu import preintegration_params
+from backend.vi_init import (InitialisationError, align_visual_inertial, estimate_gyro_bias_with_std, is_static,
+                             static_init)
 from backend.visual_sfm import baseline_error, baseline_factor
 
 V101 = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
@@ -25,6 +27,8 @@ GRAVITY_TOL_DEG = 1.0
 SCALE_TOL = 0.02
 VELOCITY_TOL = 0.05
 GYRO_BIAS_TOL = 2e-3
+ATTITUDE_NOISE_RAD = 5e-3  # per keyframe, about what a mono SfM gives on fast motion
+BIAS_COVERAGE_SIGMAS = 4.0
 STATIC_S = 4.0
 STATIC_GRAVITY_TOL_DEG = 2.0
 
@@ -68,6 +72,26 @@ def test_alignment_recovers_gravity_scale_velocity_bias(seed, mono):
     assert np.allclose(res.T_wb[0][:3, 3], 0.0, atol=1e-9)
     x0 = res.T_wb[0][:3, 0]
     assert abs(np.arctan2(x0[1], x0[0])) < 1e-9
+
+
+def test_gyro_bias_std_follows_the_attitude_noise():
+    """The alignment's gyro-bias deviation is small for exact attitudes and grows with their noise, and the
+    estimate's error stays within a few deviations (the window's prior on the first bias is no tighter)."""
+    ts, T_vc, T_bc, imu, _, _, bg_true = _visual_inputs(0, True)
+    params = preintegration_params(EUROC_IMU_NOISE)
+    R_vb = T_vc[:, :3, :3] @ T_bc[:3, :3].T
+    _, std_exact = estimate_gyro_bias_with_std(ts, R_vb, imu, params)
+    rng = np.random.default_rng(3)
+    noisy = np.stack([Rotation.from_rotvec(rng.normal(scale=ATTITUDE_NOISE_RAD, size=3)).as_matrix() @ R
+                      for R in R_vb])
+    bg, std_noisy = estimate_gyro_bias_with_std(ts, noisy, imu, params)
+    print(f"gyro bias std: exact attitudes {std_exact.max():.2e}, noisy {std_noisy.min():.2e}-{std_noisy.max():.2e}"
+          f" rad/s, error {np.abs(bg - bg_true).max():.2e}")
+    assert std_exact.max() < GYRO_BIAS_TOL
+    assert std_noisy.min() > 10 * std_exact.max()
+    assert np.all(np.abs(bg - bg_true) < BIAS_COVERAGE_SIGMAS * std_noisy)
+    res = align_visual_inertial(ts, T_vc, T_bc, imu, EUROC_IMU_NOISE, mono=True)
+    assert res.gyro_bias_std is not None and res.gyro_bias_std.shape == (3,)
 
 
 def test_alignment_rejects_inconsistent_poses():
