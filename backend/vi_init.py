@@ -148,8 +148,8 @@ def estimate_gyro_bias_with_std(times: np.ndarray, R_vb: np.ndarray, imu: ImuDat
     """:func:`estimate_gyro_bias` and the per-axis standard deviation (3,) rad/s of the estimate.
 
     The deviation is the least-squares one, with the rotations' noise taken from the fit's own residual:
-    with the visual attitudes of a mono SfM on fast motion it reached 0.04 rad/s, against the 0.005 rad/s a
-    window might assume after an alignment (and the estimate was off by up to 0.1 rad/s).
+    with the visual attitudes of a mono SfM on a fast synthetic start it read 0.015-0.023 rad/s, against the
+    0.005 rad/s the classic window had assumed after an alignment (and the estimate was off by up to 0.1 rad/s).
     """
     bg = np.zeros(3) if gyro_bias0 is None else np.asarray(gyro_bias0, float).copy()
     for _ in range(GYRO_BIAS_ITERATIONS):

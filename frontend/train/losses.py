@@ -22,6 +22,9 @@ ITER_DECAY = 0.9  # later iterations weigh more: gamma^(K-1-k)
 @dataclass
 class LossWeights:
     pose: float = 10.0
+    # L_pose = translation error (m) + rotation * rotation error (rad); 1 is DROID's (and the paper's) sum.
+    # A clip's rotation error is a fifth of its L_pose at 1, while a VIO turns every later position by it
+    rotation: float = 1.0
     flow: float = 0.05
     repro: float = 0.01
     metric: float = 0.01
@@ -63,7 +66,7 @@ def clip_loss(states: list[IterationState], G_gt, coords_gt, valid_gt, ii, jj, a
     for k, st in enumerate(states):
         g = ITER_DECAY ** (K - 1 - k)
         te, re = relative_pose_error(st.G, G_gt, ii, jj)
-        l_pose = (te + re).mean()
+        l_pose = (te + wts.rotation * re).mean()
         l_flow = flow_epe(st.coords, coords_gt, valid_gt * st.valid)
         l_repro = ((st.target - st.coords).norm(dim=-1) * st.valid).sum() / st.valid.sum().clamp_min(1.0)
         l_metric = coords_gt.new_zeros(())

@@ -288,7 +288,7 @@ class Trainer:
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
                     setattr(train_cfg, key, saved[key])
-            if "losses" in saved and saved["losses"] != asdict(train_cfg.losses):
+            if "losses" in saved and {**asdict(LossWeights()), **saved["losses"]} != asdict(train_cfg.losses):
                 # the loss weights are part of what the run optimises: a resume keeps them
                 log.warning("resume: keeping the run's loss weights %s (asked for %s)", saved["losses"],
                             asdict(train_cfg.losses))
