@@ -134,22 +134,14 @@ def _gyro_bias_system(times, R_vb, imu, params, bg) -> tuple[np.ndarray, np.ndar
 
 def estimate_gyro_bias(times: np.ndarray, R_vb: np.ndarray, imu: ImuData,
                        params: gtsam.PreintegrationCombinedParams,
-                       gyro_bias0: np.ndarray | None = None) -> np.ndarray:
-    """Gyro bias (3,) rad/s from keyframe body attitudes ``R_vb`` (K,3,3) at ``times`` (K,).
+                       gyro_bias0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gyro bias (3,) rad/s from keyframe body attitudes ``R_vb`` (K,3,3) at ``times`` (K,), and the per-axis
+    standard deviation (3,) rad/s of the estimate.
 
-    Minimises sum_k |Log(dR_k,k+1(bg)^T R_vb_k^T R_vb_k+1)|^2 (linearised, iterated).
-    """
-    return estimate_gyro_bias_with_std(times, R_vb, imu, params, gyro_bias0)[0]
-
-
-def estimate_gyro_bias_with_std(times: np.ndarray, R_vb: np.ndarray, imu: ImuData,
-                                params: gtsam.PreintegrationCombinedParams,
-                                gyro_bias0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`estimate_gyro_bias` and the per-axis standard deviation (3,) rad/s of the estimate.
-
-    The deviation is the least-squares one, with the rotations' noise taken from the fit's own residual:
-    with the visual attitudes of a mono SfM on a fast synthetic start it read 0.015-0.023 rad/s, against the
-    0.005 rad/s the classic window had assumed after an alignment (and the estimate was off by up to 0.1 rad/s).
+    Minimises sum_k |Log(dR_k,k+1(bg)^T R_vb_k^T R_vb_k+1)|^2 (linearised, iterated). The deviation is the
+    least-squares one, with the rotations' noise taken from the fit's own residual: with the visual attitudes
+    of a mono SfM on a fast synthetic start it read 0.015-0.023 rad/s, against the 0.005 rad/s the classic
+    window had assumed after an alignment (and the estimate was off by up to 0.1 rad/s).
     """
     bg = np.zeros(3) if gyro_bias0 is None else np.asarray(gyro_bias0, float).copy()
     for _ in range(GYRO_BIAS_ITERATIONS):
@@ -281,7 +273,7 @@ def align_visual_inertial(times: np.ndarray, T_vc: np.ndarray, T_bc: np.ndarray,
     R_vb = T_vc[:, :3, :3] @ R_bc.T
     p_vc = T_vc[:, :3, 3]
 
-    bg, bg_std = estimate_gyro_bias_with_std(times, R_vb, imu, params)
+    bg, bg_std = estimate_gyro_bias(times, R_vb, imu, params)
     vel_pims = [preintegrate(imu, times[k], times[k + 1], make_bias(bg), params) for k in range(len(times) - 1)]
     pos_pairs = _pairs(times, position_span_s)
     pos_pims = [preintegrate(imu, times[i], times[j], make_bias(bg), params) for i, j in pos_pairs]

@@ -196,13 +196,13 @@ def test_a_poorly_determined_initial_gyro_bias_is_corrected(monkeypatch):
     seed = ATE_SEED
     world = _world(seed, SHORT_RUN_S)
     _, bg_true, _ = world.imu()
-    honest = vi_init.estimate_gyro_bias_with_std
+    honest = vi_init.estimate_gyro_bias
 
     def off(*args, **kwargs):
         bg, _ = honest(*args, **kwargs)
         return bg + INIT_BIAS_ERROR, np.full(3, INIT_BIAS_STD)
 
-    monkeypatch.setattr(vi_init, "estimate_gyro_bias_with_std", off)
+    monkeypatch.setattr(vi_init, "estimate_gyro_bias", off)
     be, _ = run_backend(world, "mono-imu", "lm", seed)
     assert be.initialised_by == "alignment"
     kf = be.keyframe_trajectory()

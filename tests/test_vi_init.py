@@ -15,7 +15,7 @@ from dvi_common.geometry import interpolate_poses, make_T
 from dvi_common.synth.generator import SynthConfig, SyntheticWorld
 
 from backend.imu import preintegration_params
-from backend.vi_init import (InitialisationError, align_visual_inertial, estimate_gyro_bias_with_std, is_static,
+from backend.vi_init import (InitialisationError, align_visual_inertial, estimate_gyro_bias, is_static,
                              static_init)
 from backend.visual_sfm import baseline_error, baseline_factor
 
@@ -80,11 +80,11 @@ def test_gyro_bias_std_follows_the_attitude_noise():
     ts, T_vc, T_bc, imu, _, _, bg_true = _visual_inputs(0, True)
     params = preintegration_params(EUROC_IMU_NOISE)
     R_vb = T_vc[:, :3, :3] @ T_bc[:3, :3].T
-    _, std_exact = estimate_gyro_bias_with_std(ts, R_vb, imu, params)
+    _, std_exact = estimate_gyro_bias(ts, R_vb, imu, params)
     rng = np.random.default_rng(3)
     noisy = np.stack([Rotation.from_rotvec(rng.normal(scale=ATTITUDE_NOISE_RAD, size=3)).as_matrix() @ R
                       for R in R_vb])
-    bg, std_noisy = estimate_gyro_bias_with_std(ts, noisy, imu, params)
+    bg, std_noisy = estimate_gyro_bias(ts, noisy, imu, params)
     print(f"gyro bias std: exact attitudes {std_exact.max():.2e}, noisy {std_noisy.min():.2e}-{std_noisy.max():.2e}"
           f" rad/s, error {np.abs(bg - bg_true).max():.2e}")
     assert std_exact.max() < GYRO_BIAS_TOL

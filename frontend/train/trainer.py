@@ -276,8 +276,9 @@ class Trainer:
                      "world_variety": saved.get("world_variety", "standard"),  # so did those before world_variety
                      "brightness_range": (None if saved.get("brightness_range") is None  # ... and brightness_range
                                           else tuple(saved["brightness_range"])),
-                     "imu_fault": saved.get("imu_fault", 0.0),  # ... and imu_fault, train_all
-                     "train_all": saved.get("train_all", False), "rest_lr_scale": saved.get("rest_lr_scale", 0.01)}
+                     "imu_fault": saved.get("imu_fault", TrainConfig.imu_fault),  # ... and imu_fault, train_all
+                     "train_all": saved.get("train_all", TrainConfig.train_all),
+                     "rest_lr_scale": saved.get("rest_lr_scale", TrainConfig.rest_lr_scale)}
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
                 raise ValueError(f"{ck_path} is a stage-{saved['stage']} run; use another --out for stage "
                                  f"{train_cfg.stage}")
