@@ -176,10 +176,15 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         raise DataError(f"eval-clips: {bad_size}")
     if args.variety != "standard" and args.dataset != "synthetic":
         raise DataError("eval-clips: --variety shapes synthetic clips; a dataset folder has its own worlds")
+    if args.vision_fault and args.dataset != "synthetic":
+        raise DataError("eval-clips: --vision-fault degrades synthetic clips' frames; a dataset folder has its own")
+    if not 0.0 <= args.vision_fault <= 1.0:
+        raise DataError(f"eval-clips: --vision-fault is a probability in [0, 1], got {args.vision_fault}")
     if args.imu_bias != "auto" and (args.imu == "off" or args.dataset == "synthetic"):
         raise DataError("eval-clips: --imu-bias is for dataset clips with --imu (synthetic clips preintegrate from zero bias, as in training)")
     values = dict(clips=args.clips, iters=args.iters, fm_mode=args.fm, frame_step=args.frame_step, imu_mode=args.imu,
-                  variety=args.variety, imu_bias=args.imu_bias, brightness=args.brightness)
+                  variety=args.variety, imu_bias=args.imu_bias, brightness=args.brightness,
+                  vision_fault=args.vision_fault)
     if args.fm_gate_px is not None:
         values["fm_gate_px"] = args.fm_gate_px
     model, ck, s = _network_and_clip_settings(args, values)
@@ -201,6 +206,9 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
         res["brightness"], res["brightness_band"] = args.brightness, list(s.brightness_band)
     if args.dataset == "synthetic":
         res["split"], res["first_seed"], res["variety"] = args.split, seed0, args.variety
+        res["vision_fault"] = args.vision_fault
+        res["vision_fault_frames"] = [None if c.vision_fault_frame is None else [c.vision_fault_frame, c.vision_fault_mode]
+                                      for c in clips]
     if args.json:
         print(json.dumps(res))
     else:
@@ -560,6 +568,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--variety", choices=WORLD_VARIETY_NAMES, default="standard",
                    help="synthetic clips: the world family (wide adds low passes over the floor, a camera "
                         "pitched down and larger rooms; training option world_variety)")
+    c.add_argument("--vision-fault", type=float, default=0.0,
+                   help="synthetic clips: probability that one free frame is degraded (motion blur, under- or "
+                        "over-exposure; training option vision_fault)")
     c.set_defaults(func=cmd_eval_clips)
 
     o = sub.add_parser("eval-rotation", help="network + DBA mirror on pure-rotation clips of real (or rendered) "

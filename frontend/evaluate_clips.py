@@ -17,6 +17,7 @@ from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 from .brightness import BRIGHTNESS_MODES, RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
 from .clip_solver import run_clip
 from .dba import FM_BASIN_PX, DbaSettings
+from . import lie_torch as lie
 from .lie_torch import so3_exp, so3_log
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
@@ -42,6 +43,7 @@ class ClipEvalSettings:
     imu_mode: str = "off"
     variety: str = "standard"  # synthetic clips: the world family (dvi_common.synth.generator.WORLD_VARIETIES)
     imu_fault: float = 0.0  # synthetic visual-inertial clips: probability of a faulty IMU pair (frontend.train.data.with_imu_fault)
+    vision_fault: float = 0.0  # synthetic clips: probability of a degraded free frame (frontend.train.vision_fault)
     imu_bias: str = "auto"  # dataset IMU clips: auto | estimate | zero (IMU_BIAS_MODES)
     brightness: str = "auto"  # dataset clips: auto (each clip's first frame into brightness_band) | off
     brightness_band: tuple[float, float] | None = RENDERED_BRIGHTNESS_BAND  # the network's (settings_for_checkpoint)
@@ -207,7 +209,8 @@ def ground_truth_bias(gt, t: float) -> np.ndarray | None:
 def synthetic_clips(s: ClipEvalSettings, seed0: int = HELD_OUT_SEED_START) -> list[ClipTensors]:
     """Held-out synthetic clips (seeds from HELD_OUT_SEED_START, never used for training)."""
     return [synthetic_clip(seed0 + k, s.width, s.height, s.frames, s.edge_radius, s.fixed_poses, s.with_imu,
-                           variety=s.variety, imu_fault=s.imu_fault if s.with_imu else 0.0)
+                           variety=s.variety, imu_fault=s.imu_fault if s.with_imu else 0.0,
+                           vision_fault=s.vision_fault)
             for k in range(s.clips)]
 
 
@@ -261,6 +264,14 @@ def median_ratio(terms: list[tuple[float, float]]) -> float | None:
     return float(np.median(ratios)) if ratios else None
 
 
+def pose_err_without_frame(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: int, frame: int) -> float:
+    """Mean camera-centre error (m) of the free frames other than ``frame`` (a degraded one), poses
+    camera-from-world (N,4,4); nan when no other frame is free."""
+    err = (lie.inv(G)[:, :3, 3] - lie.inv(G_gt)[:, :3, 3]).norm(dim=-1)
+    keep = [k for k in range(n_fixed, G.shape[0]) if k != frame]
+    return float(err[keep].mean()) if keep else float("nan")
+
+
 def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device: str = "cpu") -> dict:
     """Mean (and median) pose / rotation / flow errors before and after ``s.iters`` iterations, the pose error after each
     iteration (``pose_err_per_iter``), and each clip's under ``per_clip``; flow EPE in full-res pixels (means
@@ -270,7 +281,7 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
     dev = resolve_device(device)
     model = model.to(dev)
     pe0, pe1, fe0, fe1, re0, re1, curves = [], [], [], [], [], [], []
-    sc0, sc1 = [], []
+    sc0, sc1, faulted, others = [], [], [], []
     with torch.no_grad():
         for c in clips:
             c = c.to(dev)
@@ -285,6 +296,9 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
             re1.append(free_pose_rotation_error_deg(last.G, c.G_gt, s.fixed_poses))
             sc0.append(free_pose_rotation_scale_terms(c.G0, c.G_gt, s.fixed_poses))
             sc1.append(free_pose_rotation_scale_terms(last.G, c.G_gt, s.fixed_poses))
+            if c.vision_fault_frame is not None:
+                faulted.append(len(pe1) - 1)
+                others.append(pose_err_without_frame(last.G, c.G_gt, s.fixed_poses, c.vision_fault_frame))
             if c.coords_gt is not None:
                 h, w = c.coords_gt.shape[1:3]
                 zero = coords_grid(h, w, c.coords_gt.dtype, dev).expand_as(c.coords_gt)  # zero flow: every point stays put
@@ -305,6 +319,11 @@ def evaluate_clips(model, clips: list[ClipTensors], s: ClipEvalSettings, device:
     per_clip = [{"pose_err_init": a, "pose_err_final": b, "rot_err_init_deg": c, "rot_err_final_deg": d,
                  "rot_scale_final": n / den if den > 0 else None}
                 for a, b, c, d, (n, den) in zip(pe0, pe1, re0, re1, sc1)]
+    if faulted:  # a degraded frame's own pose may be lost: do its bad edges pull the other frames?
+        out.update({"vision_faults": len(faulted), "pose_err_final_other_frames": float(np.mean(others)),
+                    "pose_err_final_other_frames_median": float(np.median(others))})
+        for k, e in zip(faulted, others):
+            per_clip[k]["pose_err_final_other_frames"] = e
     if fe0:
         out.update({"flow_epe_init": float(np.mean(fe0)), "flow_epe_final": float(np.mean(fe1)),
                     "flow_epe_init_median": float(np.median(fe0)), "flow_epe_final_median": float(np.median(fe1))})

@@ -17,6 +17,7 @@ from .. import lie_torch as lie
 from ..clip_solver import DISP_INIT, clip_edges, grid_intrinsics, grid_inverse_depth
 from ..net.model import ENCODER_STRIDE
 from ..projective import projective_transform
+from .vision_fault import VISION_FAULT_SEED_OFFSET, with_vision_fault
 
 HELD_OUT_SEED_START = 10_000_000
 VALIDATION_SEED_START = 5_000_000
@@ -58,6 +59,8 @@ class ClipTensors:
     vel_gt: torch.Tensor | None = None
     vel0: torch.Tensor | None = None
     imu_fault_pair: int | None = None  # the pair k -> k+1 whose IMU samples carry an injected fault, if any
+    vision_fault_frame: int | None = None  # the frame whose image carries an injected defect, if any
+    vision_fault_mode: str | None = None  # its defect (frontend.train.vision_fault.VISION_FAULT_MODES)
 
     def to(self, device) -> "ClipTensors":
         """A copy with every tensor (IMU terms included) on ``device``."""
@@ -148,17 +151,27 @@ def with_imu_fault(imu, times: np.ndarray, rng: np.random.Generator):
 def synthetic_clip(seed: int, width: int, height: int, n_frames: int = 7, edge_radius: int = 2,
                    n_fixed: int = 2, with_imu: bool = False,
                    flow_range: tuple[float, float] = CLIP_MEAN_FLOW_GRID_PX, variety: str = "standard",
-                   brightness_range: tuple[float, float] | None = None, imu_fault: float = 0.0) -> ClipTensors:
+                   brightness_range: tuple[float, float] | None = None, imu_fault: float = 0.0,
+                   vision_fault: float = 0.0) -> ClipTensors:
     """A synthetic clip from world ``seed`` of the family ``variety`` (with IMU terms for visual-inertial
     stages if asked), its frames spaced for a mean consecutive flow drawn from ``flow_range`` (grid px) and
     its exposure set for a mean brightness drawn from ``brightness_range`` (None: as rendered;
     :func:`random_clip`). ``imu_fault`` in [0, 1]: the probability that one pair's IMU samples carry a fault
-    (:func:`with_imu_fault`, drawn from the seed: the same seed gives the same fault)."""
-    if not 0.0 <= imu_fault <= 1.0:
-        raise ValueError(f"imu_fault is a probability in [0, 1], got {imu_fault}")
+    (:func:`with_imu_fault`, drawn from the seed: the same seed gives the same fault). ``vision_fault`` in
+    [0, 1]: the probability that one free frame's image carries a defect (blur, under- or over-exposure;
+    :func:`frontend.train.vision_fault.with_vision_fault`, also drawn from the seed)."""
+    for name, p in (("imu_fault", imu_fault), ("vision_fault", vision_fault)):
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"{name} is a probability in [0, 1], got {p}")
     c = random_clip(seed, n_frames=n_frames, width=width, height=height, flow_range=flow_range, variety=variety,
                     brightness_range=brightness_range)
-    ct = make_clip_tensors(c.images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
+    images, fault_frame, fault_mode = c.images, None, None
+    if vision_fault > 0:
+        rng = np.random.default_rng(seed + VISION_FAULT_SEED_OFFSET)
+        if rng.random() < vision_fault:
+            images, fault_frame, fault_mode = with_vision_fault(c.images, n_fixed, rng)
+    ct = make_clip_tensors(images, c.T_wc, c.K, c.depths, n_fixed, edge_radius)
+    ct.vision_fault_frame, ct.vision_fault_mode = fault_frame, fault_mode
     if with_imu:
         from dvi_common.data.types import EUROC_IMU_NOISE
         from dvi_common.synth.imu import GRAVITY_W

@@ -71,6 +71,7 @@ class TrainConfig:
     train_all: bool = False  # stage 3: every module trains (the issue's "nothing fixed"), the rest at lr * rest_lr_scale
     rest_lr_scale: float = 0.01  # train_all: the learning rate of the modules other than the stage's own, relative to lr
     imu_fault: float = 0.0  # stage 3, synthetic clips: probability of a faulty IMU pair per clip (frontend.train.data.with_imu_fault)
+    vision_fault: float = 0.0  # synthetic clips: probability of a degraded free frame per clip (frontend.train.vision_fault)
     n_fixed: int = 2
     base_seed: int = TRAIN_SEED_START
     checkpoint_every: int = 50
@@ -101,8 +102,9 @@ class TrainConfig:
             if problem:
                 raise ValueError(problem)
             self.brightness_range = tuple(float(v) for v in self.brightness_range)
-        if not 0.0 <= self.imu_fault <= 1.0:
-            raise ValueError(f"imu_fault is a probability in [0, 1], got {self.imu_fault}")
+        for name in ("imu_fault", "vision_fault"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} is a probability in [0, 1], got {getattr(self, name)}")
 
 
 WARMUP_FRACTION = 0.01
@@ -277,6 +279,7 @@ class Trainer:
                      "brightness_range": (None if saved.get("brightness_range") is None  # ... and brightness_range
                                           else tuple(saved["brightness_range"])),
                      "imu_fault": saved.get("imu_fault", TrainConfig.imu_fault),  # ... and imu_fault, train_all
+                     "vision_fault": saved.get("vision_fault", TrainConfig.vision_fault),
                      "train_all": saved.get("train_all", TrainConfig.train_all),
                      "rest_lr_scale": saved.get("rest_lr_scale", TrainConfig.rest_lr_scale)}
             if saved.get("stage", train_cfg.stage) != train_cfg.stage:
@@ -284,7 +287,7 @@ class Trainer:
                                  f"{train_cfg.stage}")
             for key in ("width", "height", "frames", "iters", "edge_radius", "n_fixed", "base_seed", "data",
                         "appearance_only", "flow_range", "world_variety", "brightness_range", "imu_fault",
-                        "train_all", "rest_lr_scale"):  # what the run trains on: a resume keeps it
+                        "vision_fault", "train_all", "rest_lr_scale"):  # what the run trains on: a resume keeps it
                 if key in saved and saved[key] != getattr(train_cfg, key):
                     log.warning("resume: keeping the run's %s=%s (asked for %s)", key, saved[key],
                                 getattr(train_cfg, key))
@@ -309,6 +312,8 @@ class Trainer:
             raise ValueError(f"rest_lr_scale must be > 0, got {train_cfg.rest_lr_scale}")
         if train_cfg.imu_fault > 0 and (train_cfg.stage != 3 or train_cfg.data != "synthetic"):
             raise ValueError("imu_fault corrupts the IMU of synthetic visual-inertial clips: stage 3 on synthetic data only")
+        if train_cfg.vision_fault > 0 and train_cfg.data != "synthetic":
+            raise ValueError("vision_fault degrades frames of synthetic clips; training on --data draws recorded clips")
         if train_cfg.brightness_range is not None and train_cfg.data != "synthetic":
             raise ValueError("brightness_range sets synthetic clips' exposure; training on --data draws recorded clips")
         if train_cfg.trainable_from and not train_cfg.init_from:
@@ -472,7 +477,8 @@ class Trainer:
         else:
             clip = synthetic_clip(self.clip_seed(), c.width, c.height, c.frames, c.edge_radius, self.n_fixed(),
                                   with_imu=vi, flow_range=c.flow_range, variety=c.world_variety,
-                                  brightness_range=c.brightness_range, imu_fault=c.imu_fault if vi else 0.0)
+                                  brightness_range=c.brightness_range, imu_fault=c.imu_fault if vi else 0.0,
+                                  vision_fault=c.vision_fault)
         clip = clip.to(self.device)
         self.model.train()
         t_forward = self._clock()
