@@ -5,15 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dvi_common.synth.image_faults import BRIGHT_GAIN, DARK_GAIN, degrade, motion_blur
 from frontend.train.data import synthetic_clip
-from frontend.train.vision_fault import (
-    BRIGHT_GAIN,
-    DARK_GAIN,
-    VISION_FAULT_MODES,
-    degrade,
-    motion_blur,
-    with_vision_fault,
-)
+from frontend.train.vision_fault import VISION_FAULT_MODES, with_vision_fault
 
 
 def _texture(h=48, w=64, seed=0) -> np.ndarray:
@@ -130,3 +124,50 @@ def test_clip_evaluation_reports_the_frames_a_degraded_one_leaves(tmp_path):
     assert all("pose_err_final_other_frames" in row for row in res["per_clip"])
     clean = evaluate_clips(DVINet(TINY_NET).eval(), synthetic_clips(ClipEvalSettings(**{**s.__dict__, "vision_fault": 0.0})), s)
     assert "vision_faults" not in clean
+
+
+def _asl_camera(root, n=20, dt_ns=50_000_000):
+    import cv2
+
+    data = root / "mav0" / "cam0" / "data"
+    data.mkdir(parents=True)
+    rows = ["#timestamp [ns],filename"]
+    for k in range(n):
+        t = 1_000_000_000 + k * dt_ns
+        cv2.imwrite(str(data / f"{t}.png"), (_texture(seed=k) * 255).astype(np.uint8))
+        rows.append(f"{t},{t}.png")
+    (root / "mav0" / "cam0" / "data.csv").write_text("\n".join(rows) + "\n")
+    (root / "mav0" / "imu0").mkdir()
+    (root / "mav0" / "imu0" / "data.csv").write_text("#t,w,a\n1,0,0\n")
+    return data
+
+
+def test_a_faulted_sequence_copy_degrades_its_drawn_frames_only(tmp_path):
+    import csv
+
+    from dvi_common.synth.image_faults import FAULTS_FILE, fault_asl_frames
+
+    src_data = _asl_camera(tmp_path / "src")
+    before = {p.name: p.read_bytes() for p in src_data.iterdir()}
+    faults = fault_asl_frames(tmp_path / "src", tmp_path / "dst", 0.25, seed=3, spared_start_s=0.3)
+    # a quarter of the 20 frames, drawn from the 13 after the spared 0.3 s
+    assert len(faults) == 5 and all(t > 1_300_000_000 for t, _ in faults)
+    assert {p.name: p.read_bytes() for p in src_data.iterdir()} == before  # the source is untouched
+    dst_data = tmp_path / "dst" / "mav0" / "cam0" / "data"
+    changed = {int(p.stem) for p in dst_data.iterdir() if p.read_bytes() != before[p.name]}
+    assert changed == {t for t, _ in faults}
+    assert (tmp_path / "dst" / "mav0" / "imu0" / "data.csv").read_text() == "#t,w,a\n1,0,0\n"
+    with open(tmp_path / "dst" / FAULTS_FILE) as f:
+        listed = [(int(r[0]), r[1]) for r in csv.reader(f) if not r[0].startswith("#")]
+    assert listed == faults
+    assert fault_asl_frames(tmp_path / "src", tmp_path / "again", 0.25, seed=3, spared_start_s=0.3) == faults
+    assert len(fault_asl_frames(tmp_path / "src", tmp_path / "all", 1.0, spared_start_s=0.3)) == 13  # capped
+    with pytest.raises(FileExistsError):
+        fault_asl_frames(tmp_path / "src", tmp_path / "dst", 0.25)
+    with pytest.raises(ValueError, match="fraction"):
+        fault_asl_frames(tmp_path / "src", tmp_path / "other", 1.5)
+    with pytest.raises(FileNotFoundError):
+        fault_asl_frames(tmp_path / "nothing", tmp_path / "other", 0.1)
+    (src_data / "1500000000.png").write_bytes(b"not a png")  # a corrupt image drawn for a fault: a clear error
+    with pytest.raises(ValueError, match="readable"):
+        fault_asl_frames(tmp_path / "src", tmp_path / "corrupt", 1.0)
