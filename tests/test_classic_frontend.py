@@ -384,3 +384,52 @@ def test_frontend_process_skips_a_frame_it_cannot_take_and_goes_on():
     worker.join(10.0)
     assert not worker.is_alive() and result["frames"] == 6
     assert got == [0, 1, 3, 4, 5] and backend.upstream_total == 5
+
+
+# ---------------------------------------------------------------------------- unusable frames
+def _degraded(frame: Frame, mode: str, seed: int = 0) -> Frame:
+    from dvi_common.synth.image_faults import degrade
+
+    rng = np.random.default_rng(seed)
+    images = {name: np.round(degrade(im.astype(np.float32) / 255.0, mode, rng) * 255).astype(np.uint8)
+              for name, im in frame.images.items()}
+    return dataclasses.replace(frame, images=images)
+
+
+@pytest.mark.parametrize("mode", ["blur", "dark", "bright"])
+def test_a_degraded_frame_is_dropped_and_the_tracks_go_on_past_it(stereo_seq, mode):
+    frames, world, _ = stereo_seq
+    fe = ClassicFrontend(world.cameras)
+    for f in frames[:3]:
+        before = fe.process(f)
+    p = fe.process(_degraded(frames[3], mode))
+    s = fe.last_stats
+    assert s.dropped and not p.is_keyframe and len(p.track_ids) == 0 and p.uv_right.shape == (0, 2)
+    assert s.alive < 0.5 * s.tracked_in  # the attempt lost most tracks
+    after = fe.process(frames[4])  # tracked from frame 2's image, two intervals back
+    assert not fe.last_stats.dropped
+    kept = np.intersect1d(before.track_ids, after.track_ids)
+    assert len(kept) > 0.8 * len(before.track_ids)
+    assert fe.totals["dropped"] == 1 and fe.totals["frames"] == 5
+
+
+def test_a_change_of_view_is_not_dropped_and_bad_frames_are_dropped_two_at_most(stereo_seq):
+    frames, world, _ = stereo_seq
+    other, _, _ = _render(seed=11, motion="slow", stereo=True, n=1)
+    fe = ClassicFrontend(world.cameras)
+    fe.process(frames[0])
+    fe.process(dataclasses.replace(other[0], index=1, t=frames[1].t))  # tracks die, the image is fine
+    assert not fe.last_stats.dropped and fe.last_stats.is_keyframe
+    fe = ClassicFrontend(world.cameras)
+    fe.process(frames[0])
+    dropped = [fe.process(_degraded(frames[i], "dark", i)) is not None and fe.last_stats.dropped for i in (1, 2, 3)]
+    assert dropped == [True, True, False]  # max_dropped_frames = 2: the third is taken as it is
+    assert fe.last_stats.is_keyframe  # ... and, its tracks lost, starts over
+    off = ClassicFrontend(world.cameras, ClassicFrontendConfig(drop_survival=0.0))
+    off.process(frames[0])
+    off.process(_degraded(frames[1], "dark"))
+    assert not off.last_stats.dropped
+    for bad in (dict(drop_survival=1.5), dict(drop_brightness_ratio=1.0), dict(drop_sharpness_ratio=0.0),
+                dict(max_dropped_frames=-1)):
+        with pytest.raises(ValueError):
+            ClassicFrontendConfig(**bad).validate()

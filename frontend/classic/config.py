@@ -50,6 +50,17 @@ class ClassicFrontendConfig:
         keyframe_min_parallax_px: mean displacement of the tracks shared with the last keyframe.
         keyframe_min_tracked_ratio: fraction of the last keyframe's tracks still alive.
         keyframe_max_interval_s: longest time between keyframes (keeps IMU preintegration short).
+    Unusable frames (a blurred, dark or washed-out image):
+        drop_survival: a frame where fewer than this fraction of the arriving tracks survive tracking, and
+            whose image also looks degraded against the last usable one (below), is dropped: it emits no
+            features and the next frame tracks from the last usable image (0: never). Fast motion also kills
+            tracks, but leaves the image as it was.
+        drop_brightness_ratio: degraded: the mean grey level changed by more than this factor either way
+            (auto-exposure moves far slower between frames).
+        drop_sharpness_ratio: degraded: the mean gradient magnitude fell below this fraction (blur).
+        drop_min_tracks: only with at least this many arriving tracks (too few say nothing).
+        max_dropped_frames: consecutive frames dropped at most; the next one is taken as it is (a real change
+            of view, not a bad image, also loses its tracks).
     Output:
         stream_id: header stream id when ``process`` is not given a header.
     """
@@ -86,6 +97,12 @@ class ClassicFrontendConfig:
     keyframe_min_tracked_ratio: float = 0.6
     keyframe_max_interval_s: float = 0.5
 
+    drop_survival: float = 0.5
+    drop_brightness_ratio: float = 2.0
+    drop_sharpness_ratio: float = 0.6
+    drop_min_tracks: int = 20
+    max_dropped_frames: int = 2
+
     stream_id: str = "classic_frontend"
 
     def validate(self) -> None:
@@ -100,6 +117,12 @@ class ClassicFrontendConfig:
             raise ValueError(f"geometric_check must be one of {GEOMETRIC_CHECKS}, got {self.geometric_check!r}")
         if not 0.0 <= self.replenish_ratio <= 1.0:
             raise ValueError("replenish_ratio must be in [0, 1]")
+        if not 0.0 <= self.drop_survival <= 1.0:
+            raise ValueError("drop_survival must be in [0, 1]")
+        if self.drop_brightness_ratio <= 1.0 or not 0.0 < self.drop_sharpness_ratio <= 1.0:
+            raise ValueError("drop_brightness_ratio must be > 1 and drop_sharpness_ratio in (0, 1]")
+        if self.max_dropped_frames < 0 or self.drop_min_tracks < 1:
+            raise ValueError("max_dropped_frames must be >= 0 and drop_min_tracks >= 1")
         if not 0.0 <= self.keyframe_min_tracked_ratio <= 1.0:
             raise ValueError("keyframe_min_tracked_ratio must be in [0, 1]")
         if self.max_disparity_px <= self.min_disparity_px:

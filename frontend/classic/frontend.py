@@ -2,7 +2,9 @@
 
 Per frame: track the live features from the previous left image (forward-backward and epipolar checks),
 decide the keyframe from the tracks, top up with new corners, match every feature into the right image,
-and emit a :class:`~dvi_common.payloads.TrackedFeaturesPayload`. Everything is a pure function of the
+and emit a :class:`~dvi_common.payloads.TrackedFeaturesPayload`. A frame where most tracks die at once and whose
+image is much darker, brighter or blurrier than the last usable one is dropped instead: it emits no features, and the next frame tracks from
+the last usable image, so one bad image does not cut every track (the backend carries the frame on the IMU). Everything is a pure function of the
 frames seen so far (OpenCV's RANSAC uses a fixed seed), so a rerun gives identical payloads.
 """
 
@@ -43,6 +45,8 @@ class FrameStats:
         total: features emitted (alive + new).
         stereo_matched: features with a right-image match; stereo_rejected_*: see StereoResult.
         is_keyframe, keyframe_reason, mean_parallax_px, tracked_ratio: see KeyframeDecision.
+        dropped: the frame was unusable (see the module notes): no features emitted, the tracks kept as they
+            were before it; the counts above then describe the attempt.
     """
 
     frame_index: int
@@ -62,12 +66,21 @@ class FrameStats:
     keyframe_reason: str = ""
     mean_parallax_px: float = 0.0
     tracked_ratio: float = 1.0
+    dropped: bool = False
 
 
 COUNT_FIELDS = ("tracked_in", "lost_klt", "rejected_fb", "rejected_geometry", "alive", "new", "total",
                 "stereo_matched", "stereo_rejected_klt", "stereo_rejected_row", "stereo_rejected_disparity",
                 "stereo_rejected_lr")
 """FrameStats fields that :attr:`ClassicFrontend.totals` sums over frames."""
+
+
+def image_quality(image: np.ndarray) -> tuple[float, float]:
+    """(mean grey level, mean Sobel gradient magnitude) of an (H,W) uint8 image: what an exposure jump or
+    motion blur changes between consecutive frames, where a change of view hardly does."""
+    img = image.astype(np.float32)
+    gx, gy = cv2.Sobel(img, cv2.CV_32F, 1, 0), cv2.Sobel(img, cv2.CV_32F, 0, 1)
+    return float(img.mean()), float(np.sqrt(gx * gx + gy * gy).mean())
 
 
 class ClassicFrontend:
@@ -80,7 +93,7 @@ class ClassicFrontend:
 
     Attributes:
         last_stats: :class:`FrameStats` of the latest frame (None before the first).
-        totals: sums of the :data:`COUNT_FIELDS` plus ``frames`` and ``keyframes`` over all frames.
+        totals: sums of the :data:`COUNT_FIELDS` plus ``frames``, ``keyframes`` and ``dropped`` over all frames.
     """
 
     def __init__(self, cameras: list[PinholeCamera], config: ClassicFrontendConfig | None = None):
@@ -108,9 +121,11 @@ class ClassicFrontend:
         self._flow = np.zeros((0, 2), np.float32)  # last frame-to-frame displacement per track, NaN if new
         self._next_id = 0
         self._seq = 0
+        self._dropped_run = 0  # consecutive frames dropped since the last usable image
+        self._prev_quality: tuple[float, float] | None = None  # (mean grey, mean gradient) of the last usable image
         self._keyframes = KeyframeSelector(self.config)
         self.last_stats: FrameStats | None = None
-        self.totals: dict[str, int] = {k: 0 for k in COUNT_FIELDS + ("frames", "keyframes")}
+        self.totals: dict[str, int] = {k: 0 for k in COUNT_FIELDS + ("frames", "keyframes", "dropped")}
 
     @property
     def is_stereo(self) -> bool:
@@ -153,7 +168,8 @@ class ClassicFrontend:
         geo_ok = epipolar_inliers(uv_prev[idx], uv[idx], self.left.K, cfg)
         stats.rejected_geometry = int((~geo_ok).sum())
         idx = idx[geo_ok]
-        self._flow = (uv[idx] - uv_prev[idx]).astype(np.float32)
+        # per frame interval: after dropped frames the previous image is that many intervals older
+        self._flow = ((uv[idx] - uv_prev[idx]) / (1 + self._dropped_run)).astype(np.float32)
         self._ids, self._uv, self._disparity = self._ids[idx], uv[idx], self._disparity[idx]
 
     def _predict(self) -> np.ndarray | None:
@@ -169,6 +185,7 @@ class ClassicFrontend:
         known = np.isfinite(flow[:, 0])
         if not known.any():
             return None
+        flow *= 1 + self._dropped_run  # from the last usable image: that many frame intervals more
         new = np.flatnonzero(~known)
         if len(new):
             kuv, kflow = self._uv[known], flow[known]
@@ -228,8 +245,22 @@ class ClassicFrontend:
         left = self._image(frame, self.left)
         stats = FrameStats(frame_index=frame.index)
 
+        before = self._ids, self._uv, self._disparity, self._flow
         self._track(left, stats)
         stats.alive = len(self._ids)
+        quality = image_quality(left)
+        if self._unusable(stats, quality):
+            self._ids, self._uv, self._disparity, self._flow = before
+            self._dropped_run += 1
+            stats.dropped = True
+            log.info("frame %d dropped: %d of %d tracks survived it (a blurred or badly exposed image?)",
+                     frame.index, stats.alive, stats.tracked_in)
+            self._count(stats)
+            empty = np.zeros((0, 2), np.float32)
+            return TrackedFeaturesPayload(header, frame.index, float(frame.t), False, np.zeros(0, np.int64), empty,
+                                          empty.copy())
+        self._dropped_run = 0
+        self._prev_quality = quality
         decision = self._keyframes.decide(frame.t, self._ids, self._uv)
         self._replenish(left, stats, force=decision.is_keyframe)
         stats.total = len(self._ids)
@@ -242,13 +273,28 @@ class ClassicFrontend:
         stats.tracked_ratio = decision.tracked_ratio
         self._prev_left = left.copy()  # the caller may reuse its image buffer
 
+        self._count(stats)
+        return TrackedFeaturesPayload(header, frame.index, float(frame.t), decision.is_keyframe,
+                                      self._ids.copy(), self._uv.copy(), uv_right.astype(np.float32))
+
+    def _unusable(self, stats: FrameStats, quality: tuple[float, float]) -> bool:
+        """Whether the frame just tracked lost most tracks at once because its image, not the view, is bad."""
+        cfg = self.config
+        if not (cfg.drop_survival > 0 and self._prev_quality is not None and self._dropped_run < cfg.max_dropped_frames
+                and stats.tracked_in >= cfg.drop_min_tracks and stats.alive < cfg.drop_survival * stats.tracked_in):
+            return False
+        (grey0, grad0), (grey, grad) = self._prev_quality, quality
+        exposure = max(grey, 1.0) / max(grey0, 1.0)  # grey levels: a black frame is 1, not 0
+        return (not 1.0 / cfg.drop_brightness_ratio <= exposure <= cfg.drop_brightness_ratio
+                or grad < cfg.drop_sharpness_ratio * grad0)
+
+    def _count(self, stats: FrameStats) -> None:
         self.last_stats = stats
         for k in COUNT_FIELDS:
             self.totals[k] += getattr(stats, k)
         self.totals["frames"] += 1
-        self.totals["keyframes"] += int(decision.is_keyframe)
-        return TrackedFeaturesPayload(header, frame.index, float(frame.t), decision.is_keyframe,
-                                      self._ids.copy(), self._uv.copy(), uv_right.astype(np.float32))
+        self.totals["keyframes"] += int(stats.is_keyframe)
+        self.totals["dropped"] += int(stats.dropped)
 
     def stats_dict(self) -> dict:
         """:attr:`last_stats` as a plain dict (for logs / JSON); empty before the first frame."""
