@@ -209,6 +209,8 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
         k_end = imu_index_after(seq.imu, float(seq.frame_times[n - 1]) + TRAILING_IMU_S)
         for k in range(k_imu, k_end):
             emit(be.add_imu(seq.imu.t[k], seq.imu.gyro[k], seq.imu.accel[k]))
+    if fe.totals["dropped"]:
+        log.info("%d frames dropped as unusable images (tracked over, carried on the IMU)", fe.totals["dropped"])
     write_keyframes(out, be.keyframe_trajectory(), KEYFRAMES_FILE)
     return {"wall_s": time.time() - t0}
 

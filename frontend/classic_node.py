@@ -50,5 +50,7 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
         life.report_progress(done, force=True)  # the player counts frames; FINISHED below counts packets
         life.announce(FINISHED, sent)
         life.wait_drained(sent)
-    log.info("frontend: processed %d frames%s", done, f" ({skipped} skipped)" if skipped else "")
+    dropped = frontend.totals["dropped"]
+    log.info("frontend: processed %d frames%s%s", done, f" ({skipped} skipped)" if skipped else "",
+             f", {dropped} dropped as unusable images (tracked over, carried on the IMU)" if dropped else "")
     return done
