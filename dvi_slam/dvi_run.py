@@ -182,5 +182,6 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
     write_keyframes(out, be.keyframe_trajectory())
     if (glob := be.global_trajectory()) is not None:
         write_tum(out / GLOBAL_FILE, glob)
-    log.info("%d keyframes, %d of them at rest (zero-motion update)", keyframes, be.zero_motion_keyframes)
+    log.info("%d keyframes, %d of them at rest (zero-motion update); %d degraded frames passed over", keyframes,
+             be.zero_motion_keyframes, fe.skipped_total)
     return {"wall_s": time.time() - t0, "keyframes": keyframes, "zero_motion_keyframes": be.zero_motion_keyframes}

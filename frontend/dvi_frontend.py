@@ -6,7 +6,9 @@ GRU hidden state. The estimate (poses, inverse depths) is owned by the backend a
 estimate induces, runs the multi-head update and returns a :class:`DenseFactorPacketPayload`.
 
 Keyframes: a frame becomes one when the network's flow to the last keyframe (one update at zero motion,
-DROID's motion filter) averages more than ``keyframe_flow`` grid pixels. A new keyframe gets edges in
+DROID's motion filter) averages more than ``keyframe_flow`` grid pixels. A frame much darker, brighter or
+blurrier than the frame before it (:func:`dvi_common.image_quality.looks_degraded`) is passed over, at most
+``max_skipped_frames`` in a row: its flow would be guessed, and as a keyframe it would feed every edge into it. A new keyframe gets edges in
 both directions to the ``radius`` previous ones; edges to keyframes outside the backend's window (or to
 sources it froze) are dropped.
 """
@@ -20,6 +22,7 @@ import numpy as np
 import torch
 
 from dvi_common.data.types import PinholeCamera
+from dvi_common.image_quality import ImageQuality, image_quality, looks_degraded
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, split_edges
 from dvi_common.transport.codec import DEFAULT_MAX_MESSAGE_BYTES
 
@@ -52,12 +55,18 @@ GLOBAL_PART_BYTES = DEFAULT_MAX_MESSAGE_BYTES // 4
 exceeds the transport's message limit in one packet, so it goes in parts well under the limit."""
 
 
+MAX_SKIPPED_FRAMES = 2
+"""Degraded frames passed over in a row, as the classic frontend's ``max_dropped_frames``."""
+
+
 @dataclass
 class DviFrontendConfig:
     """Keyframe graph settings.
 
     Attributes:
         keyframe_flow: motion-filter threshold (grid pixels); radius: edges to this many previous keyframes.
+        max_skipped_frames: degraded frames passed over in a row at most (0: none); the next is taken as it is
+            (a real change of light, not a bad image).
         iterations: network + backend iterations per new keyframe; feature_metric: send w^f and F^a.
         global_iterations: iterations of the global (VI-SLAM) phase at the end of the run (0: VIO only);
         spatial_max_flow, spatial_per_keyframe: spatial edges of the global frame graph.
@@ -69,6 +78,7 @@ class DviFrontendConfig:
     keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
     max_keyframe_gap_s: float = MAX_KEYFRAME_GAP_S
     radius: int = 2
+    max_skipped_frames: int = MAX_SKIPPED_FRAMES
     iterations: int = 4
     feature_metric: bool = True
     global_iterations: int = 0
@@ -128,6 +138,9 @@ class DviFrontend:
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
         self.gain: float | None = None  # the run's brightness gain, fixed by the first frame (brightness_band)
+        self.last_quality: ImageQuality | None = None  # of the last frame not passed over
+        self.skipped_run = 0  # degraded frames passed over since then
+        self.skipped_total = 0
 
     # ------------------------------------------------------------------------------------ keyframes
     def check_images(self, frame: int, image: np.ndarray | None, right_image: np.ndarray | None = None,
@@ -153,6 +166,17 @@ class DviFrontend:
         """Encode a grey uint8 image (H,W) (and the right one of a stereo rig); keep it as a keyframe when it
         moved enough. Returns True if kept."""
         images = self.check_images(frame, image, right_image)
+        quality = image_quality(images[0])
+        if (self.keyframes and self.skipped_run < self.cfg.max_skipped_frames
+                and looks_degraded(quality, self.last_quality)):
+            self.skipped_run += 1
+            self.skipped_total += 1
+            self.keyframe_flow = None
+            log.info("frame %d passed over: a degraded image (mean grey %.0f, sharpness %.1f against %.0f, %.1f)",
+                     frame, quality.mean_grey, quality.sharpness, self.last_quality.mean_grey,
+                     self.last_quality.sharpness)
+            return False
+        self.skipped_run, self.last_quality = 0, quality
         x = np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images])
         if self.cfg.brightness_band is not None:
             if self.gain is None:

@@ -80,5 +80,6 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
         session.finish()
         life.announce(FINISHED, session.sent)
         life.wait_drained(session.sent)
-    log.info("frontend: %d frames, %d keyframes, %d packets", done, keyframes, session.sent)
+    log.info("frontend: %d frames, %d keyframes, %d packets%s", done, keyframes, session.sent,
+             f", {fe.skipped_total} degraded frames passed over" if fe.skipped_total else "")
     return {"frames": done, "keyframes": keyframes, "packets": session.sent}

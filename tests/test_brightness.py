@@ -74,7 +74,8 @@ def test_the_frontend_scales_a_run_by_the_first_frames_gain():
     bright = rng.integers(180, 230, (48, 64)).astype(np.uint8)  # mean about 0.8
     dark = (bright // 4).astype(np.uint8)
     model = _Recorder()
-    fe = DviFrontend(model, cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=(0.2, 0.4)))
+    # max_skipped_frames 0: a frame four times darker than the one before would otherwise be passed over
+    fe = DviFrontend(model, cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=(0.2, 0.4), max_skipped_frames=0))
     fe.add_frame(0, 0.0, bright)
     fe.add_frame(1, 0.1, dark)
     gain = 0.4 / (bright.mean() / 255.0)

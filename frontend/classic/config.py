@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from dvi_common.image_quality import BRIGHTNESS_RATIO, SHARPNESS_RATIO
+
 GEOMETRIC_CHECKS = ("fundamental", "essential", "none")
 
 
@@ -98,8 +100,8 @@ class ClassicFrontendConfig:
     keyframe_max_interval_s: float = 0.5
 
     drop_survival: float = 0.5
-    drop_brightness_ratio: float = 2.0
-    drop_sharpness_ratio: float = 0.6
+    drop_brightness_ratio: float = BRIGHTNESS_RATIO
+    drop_sharpness_ratio: float = SHARPNESS_RATIO
     drop_min_tracks: int = 20
     max_dropped_frames: int = 2
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from dvi_common.data.types import Frame, PinholeCamera
+from dvi_common.image_quality import ImageQuality, image_quality, looks_degraded
 from dvi_common.payloads import Header, TrackedFeaturesPayload
 
 from .config import ClassicFrontendConfig
@@ -75,14 +76,6 @@ COUNT_FIELDS = ("tracked_in", "lost_klt", "rejected_fb", "rejected_geometry", "a
 """FrameStats fields that :attr:`ClassicFrontend.totals` sums over frames."""
 
 
-def image_quality(image: np.ndarray) -> tuple[float, float]:
-    """(mean grey level, mean Sobel gradient magnitude) of an (H,W) uint8 image: what an exposure jump or
-    motion blur changes between consecutive frames, where a change of view hardly does."""
-    img = image.astype(np.float32)
-    gx, gy = cv2.Sobel(img, cv2.CV_32F, 1, 0), cv2.Sobel(img, cv2.CV_32F, 0, 1)
-    return float(img.mean()), float(np.sqrt(gx * gx + gy * gy).mean())
-
-
 class ClassicFrontend:
     """Feature tracker for a mono or rectified-stereo rig.
 
@@ -122,7 +115,7 @@ class ClassicFrontend:
         self._next_id = 0
         self._seq = 0
         self._dropped_run = 0  # consecutive frames dropped since the last usable image
-        self._prev_quality: tuple[float, float] | None = None  # (mean grey, mean gradient) of the last usable image
+        self._prev_quality: ImageQuality | None = None  # of the last usable image
         self._keyframes = KeyframeSelector(self.config)
         self.last_stats: FrameStats | None = None
         self.totals: dict[str, int] = {k: 0 for k in COUNT_FIELDS + ("frames", "keyframes", "dropped")}
@@ -277,16 +270,13 @@ class ClassicFrontend:
         return TrackedFeaturesPayload(header, frame.index, float(frame.t), decision.is_keyframe,
                                       self._ids.copy(), self._uv.copy(), uv_right.astype(np.float32))
 
-    def _unusable(self, stats: FrameStats, quality: tuple[float, float]) -> bool:
+    def _unusable(self, stats: FrameStats, quality: ImageQuality) -> bool:
         """Whether the frame just tracked lost most tracks at once because its image, not the view, is bad."""
         cfg = self.config
         if not (cfg.drop_survival > 0 and self._prev_quality is not None and self._dropped_run < cfg.max_dropped_frames
                 and stats.tracked_in >= cfg.drop_min_tracks and stats.alive < cfg.drop_survival * stats.tracked_in):
             return False
-        (grey0, grad0), (grey, grad) = self._prev_quality, quality
-        exposure = max(grey, 1.0) / max(grey0, 1.0)  # grey levels: a black frame is 1, not 0
-        return (not 1.0 / cfg.drop_brightness_ratio <= exposure <= cfg.drop_brightness_ratio
-                or grad < cfg.drop_sharpness_ratio * grad0)
+        return looks_degraded(quality, self._prev_quality, cfg.drop_brightness_ratio, cfg.drop_sharpness_ratio)
 
     def _count(self, stats: FrameStats) -> None:
         self.last_stats = stats

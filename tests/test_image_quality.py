@@ -1,0 +1,69 @@
+"""The degraded-image test both frontends use (dvi_common.image_quality), on rendered flights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dvi_common.data.types import PinholeCamera
+from dvi_common.image_quality import image_quality, looks_degraded
+from dvi_common.synth.generator import SynthConfig, SyntheticWorld
+from dvi_common.synth.image_faults import FAULT_MODES, degrade
+from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
+from frontend.net.config import TINY_NET
+from frontend.net.model import DVINet
+
+W, H = 160, 96  # the frontend tests' size (a blur streak of 6-16 px)
+QUALITY_SIZE = (320, 192)  # the learned system's run size: a blur streak of 4-10 % of the width is 13-32 px there
+
+
+def _flight(motion: str, n: int, seed: int = 5, size=(W, H)) -> list[np.ndarray]:
+    world = SyntheticWorld(SynthConfig(seed=seed, motion=motion, width=size[0], height=size[1],
+                                       duration=n / 20.0 + 0.5))
+    return [world.render_frame(i, float(t))[0][0] for i, t in enumerate(world.frame_times()[:n])]
+
+
+def _spoil(image: np.ndarray, mode: str, seed: int = 0) -> np.ndarray:
+    out = degrade(image.astype(np.float32) / 255.0, mode, np.random.default_rng(seed))
+    return np.round(out * 255).astype(np.uint8)
+
+
+def test_consecutive_frames_never_look_degraded_and_spoiled_ones_do():
+    for motion in ("slow", "fast"):
+        frames = _flight(motion, 12, size=QUALITY_SIZE)
+        q = [image_quality(f) for f in frames]
+        assert not any(looks_degraded(b, a) for a, b in zip(q, q[1:])), motion
+        for k, mode in enumerate(FAULT_MODES * 3):
+            spoiled = image_quality(_spoil(frames[k + 1], mode, k))
+            assert looks_degraded(spoiled, q[k]), (motion, mode)
+    q = image_quality(np.zeros(frames[0].shape, np.uint8))  # black: finite, and far darker than any lit frame
+    assert q.mean_grey == 0.0 and looks_degraded(q, image_quality(frames[0]))
+    assert not looks_degraded(image_quality(frames[0]), image_quality(frames[0]))
+
+
+def test_the_learned_frontend_passes_over_degraded_frames_two_at_most():
+    frames = _flight("slow", 6)
+    cam = PinholeCamera("cam0", W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
+    fe = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0))
+    assert fe.add_frame(0, 0.0, frames[0])
+    kept = [fe.add_frame(i, 0.05 * i, _spoil(frames[i], "dark", i)) for i in (1, 2, 3)]
+    assert kept == [False, False, True]  # the third in a row is taken as it is (keyframe_flow 0: a keyframe)
+    assert fe.skipped_total == 2 and [k.frame for k in fe.keyframes] == [0, 3]
+    # the reference is now the dark frame 3, so the lit frame 4 is the odd one: passed over too (bounded the same way)
+    assert fe.add_frame(4, 0.2, frames[4]) is False and fe.skipped_total == 3
+    off = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, max_skipped_frames=0))
+    off.add_frame(0, 0.0, frames[0])
+    assert off.add_frame(1, 0.05, _spoil(frames[1], "blur")) and off.skipped_total == 0
+
+
+@pytest.mark.parametrize("mode", FAULT_MODES)
+def test_a_passed_over_frame_leaves_the_graph_as_it_was(mode):
+    frames = _flight("fast", 4)
+    cam = PinholeCamera("cam0", W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
+    fe = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0))
+    fe.add_frame(0, 0.0, frames[0])
+    fe.add_frame(1, 0.05, frames[1])
+    edges = set(fe.hidden)
+    assert fe.add_frame(2, 0.1, _spoil(frames[2], mode)) is False
+    assert set(fe.hidden) == edges and fe.keyframe_flow is None
+    assert fe.add_frame(3, 0.15, frames[3]) and fe.keyframes[-1].frame == 3
