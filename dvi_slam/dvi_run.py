@@ -184,4 +184,5 @@ def run_dvi_sequential(seq, out: Path, weights: str | None, window: int = 8, ite
         write_tum(out / GLOBAL_FILE, glob)
     log.info("%d keyframes, %d of them at rest (zero-motion update); %d degraded frames passed over", keyframes,
              be.zero_motion_keyframes, fe.skipped_total)
-    return {"wall_s": time.time() - t0, "keyframes": keyframes, "zero_motion_keyframes": be.zero_motion_keyframes}
+    return {"wall_s": time.time() - t0, "keyframes": keyframes, "zero_motion_keyframes": be.zero_motion_keyframes,
+            "degraded_frames_set_aside": fe.skipped_total}

@@ -169,7 +169,9 @@ def main_frontend(argv=None) -> int:
         from frontend.classic_node import run_classic_frontend
 
         cams = seq.cameras[:2] if args.sensors == "stereo-imu" else seq.cameras[:1]
-        return {"frames": run_classic_frontend(transport, cams, idle_timeout_s=args.idle_timeout)}
+        counts: dict = {}
+        frames = run_classic_frontend(transport, cams, idle_timeout_s=args.idle_timeout, counts=counts)
+        return {"frames": frames, **counts}
 
     return _main("frontend", argv, add_frontend_options, run)
 

@@ -212,7 +212,7 @@ def run_sequential(seq, out: Path, opt: RunOptions) -> dict[str, float]:
     if fe.totals["dropped"]:
         log.info("%d frames dropped as unusable images (tracked over, carried on the IMU)", fe.totals["dropped"])
     write_keyframes(out, be.keyframe_trajectory(), KEYFRAMES_FILE)
-    return {"wall_s": time.time() - t0}
+    return {"wall_s": time.time() - t0, "degraded_frames_set_aside": fe.totals["dropped"]}
 
 
 def clear_outputs(out: Path) -> None:
@@ -257,7 +257,12 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
     for name in PROCESS_NAMES:
         f = out / PROCESS_REPORT.format(name)
         if f.is_file():
-            rss[name] = json.loads(f.read_text())["peak_rss_mb"]
+            report = json.loads(f.read_text())
+            rss[name] = report["peak_rss_mb"]
+            if name == "frontend" and "degraded_frames_set_aside" in report:
+                timing = {**timing, "degraded_frames_set_aside": report["degraded_frames_set_aside"]}
+    if "degraded_frames_set_aside" in timing:  # frames the frontend dropped / passed over as degraded images
+        metrics["degraded_frames_set_aside"] = int(timing["degraded_frames_set_aside"])
     if sequential:
         import resource
 

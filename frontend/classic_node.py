@@ -19,10 +19,12 @@ DOWNSTREAM = "backend"
 
 
 def run_classic_frontend(transport, cameras: list[PinholeCamera], config: ClassicFrontendConfig | None = None,
-                         idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0) -> int:
+                         idle_timeout_s: float = 60.0, wait_subscribers_s: float = 60.0,
+                         counts: dict | None = None) -> int:
     """Process frames until the player has finished and every frame it sent is handled.
 
-    Returns the number of frames processed. Raises RuntimeError if the player dies first or nothing
+    Returns the number of frames processed; ``counts``, when given, receives ``degraded_frames_set_aside``
+    (frames the tracker dropped as unusable images). Raises RuntimeError if the player dies first or nothing
     arrives for ``idle_timeout_s``.
     """
     frontend = ClassicFrontend(cameras, config)
@@ -51,6 +53,8 @@ def run_classic_frontend(transport, cameras: list[PinholeCamera], config: Classi
         life.announce(FINISHED, sent)
         life.wait_drained(sent)
     dropped = frontend.totals["dropped"]
+    if counts is not None:
+        counts["degraded_frames_set_aside"] = dropped
     log.info("frontend: processed %d frames%s%s", done, f" ({skipped} skipped)" if skipped else "",
              f", {dropped} dropped as unusable images (tracked over, carried on the IMU)" if dropped else "")
     return done

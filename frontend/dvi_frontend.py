@@ -7,8 +7,8 @@ estimate induces, runs the multi-head update and returns a :class:`DenseFactorPa
 
 Keyframes: a frame becomes one when the network's flow to the last keyframe (one update at zero motion,
 DROID's motion filter) averages more than ``keyframe_flow`` grid pixels. A frame much darker, brighter or
-blurrier than the frame before it (:func:`dvi_common.image_quality.looks_degraded`) is passed over, at most
-``max_skipped_frames`` in a row: its flow would be guessed, and as a keyframe it would feed every edge into it. A new keyframe gets edges in
+blurrier than the last frame taken (:class:`dvi_common.image_quality.DegradedFrameGate`) is passed over, at
+most ``max_skipped_frames`` in a row: its flow would be guessed, and as a keyframe it would feed every edge into it. A new keyframe gets edges in
 both directions to the ``radius`` previous ones; edges to keyframes outside the backend's window (or to
 sources it froze) are dropped.
 """
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from dvi_common.data.types import PinholeCamera
-from dvi_common.image_quality import ImageQuality, image_quality, looks_degraded
+from dvi_common.image_quality import MAX_PASSED_OVER, DegradedFrameGate, image_quality
 from dvi_common.payloads import DenseFactorPacketPayload, Header, StatePayload, split_edges
 from dvi_common.transport.codec import DEFAULT_MAX_MESSAGE_BYTES
 
@@ -55,10 +55,6 @@ GLOBAL_PART_BYTES = DEFAULT_MAX_MESSAGE_BYTES // 4
 exceeds the transport's message limit in one packet, so it goes in parts well under the limit."""
 
 
-MAX_SKIPPED_FRAMES = 2
-"""Degraded frames passed over in a row, as the classic frontend's ``max_dropped_frames``."""
-
-
 @dataclass
 class DviFrontendConfig:
     """Keyframe graph settings.
@@ -78,7 +74,7 @@ class DviFrontendConfig:
     keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
     max_keyframe_gap_s: float = MAX_KEYFRAME_GAP_S
     radius: int = 2
-    max_skipped_frames: int = MAX_SKIPPED_FRAMES
+    max_skipped_frames: int = MAX_PASSED_OVER
     iterations: int = 4
     feature_metric: bool = True
     global_iterations: int = 0
@@ -138,9 +134,12 @@ class DviFrontend:
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
         self.gain: float | None = None  # the run's brightness gain, fixed by the first frame (brightness_band)
-        self.last_quality: ImageQuality | None = None  # of the last frame not passed over
-        self.skipped_run = 0  # degraded frames passed over since then
-        self.skipped_total = 0
+        self.gate = DegradedFrameGate(self.cfg.max_skipped_frames)  # ValueError below 0
+
+    @property
+    def skipped_total(self) -> int:
+        """Degraded frames passed over so far."""
+        return self.gate.total
 
     # ------------------------------------------------------------------------------------ keyframes
     def check_images(self, frame: int, image: np.ndarray | None, right_image: np.ndarray | None = None,
@@ -167,16 +166,12 @@ class DviFrontend:
         moved enough. Returns True if kept."""
         images = self.check_images(frame, image, right_image)
         quality = image_quality(images[0])
-        if (self.keyframes and self.skipped_run < self.cfg.max_skipped_frames
-                and looks_degraded(quality, self.last_quality)):
-            self.skipped_run += 1
-            self.skipped_total += 1
+        if self.gate.pass_over(quality):
             self.keyframe_flow = None
+            ref = self.gate.reference
             log.info("frame %d passed over: a degraded image (mean grey %.0f, sharpness %.1f against %.0f, %.1f)",
-                     frame, quality.mean_grey, quality.sharpness, self.last_quality.mean_grey,
-                     self.last_quality.sharpness)
+                     frame, quality.mean_grey, quality.sharpness, ref.mean_grey, ref.sharpness)
             return False
-        self.skipped_run, self.last_quality = 0, quality
         x = np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images])
         if self.cfg.brightness_band is not None:
             if self.gain is None:

@@ -82,4 +82,5 @@ def run_dvi_frontend(transport, model, camera: PinholeCamera, config: DviFronten
         life.wait_drained(session.sent)
     log.info("frontend: %d frames, %d keyframes, %d packets%s", done, keyframes, session.sent,
              f", {fe.skipped_total} degraded frames passed over" if fe.skipped_total else "")
-    return {"frames": done, "keyframes": keyframes, "packets": session.sent}
+    return {"frames": done, "keyframes": keyframes, "packets": session.sent,
+            "degraded_frames_set_aside": fe.skipped_total}

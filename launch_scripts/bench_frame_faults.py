@@ -54,7 +54,8 @@ def main() -> None:
         for condition, ds in ([] if args.no_clean else [("clean", src)]) + [("faulted", faulted)]:
             t0 = time.time()
             m = _run(ds, work / f"run_{system}_{condition}", system, args.weights)
-            print(f"{system} {condition}: ATE {m.get('ate_rmse', float('nan')):.4f} m ({time.time() - t0:.0f} s)"
+            ate = m.get("ate_rmse")
+            print(f"{system} {condition}: ATE {'n/a' if ate is None else f'{ate:.4f} m'} ({time.time() - t0:.0f} s)"
                   + (f", failed: {m['error']}" if "error" in m else ""), flush=True)
             runs.append({"system": system, "condition": condition, **m})
     summary = {"dataset": str(src), "fraction": args.fraction, "seed": args.seed, "spared_start_s": SPARED_START_S,

@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.imu_fault > 0 and args.vision_fault > 0:
+        ap.error("--imu-fault and --vision-fault together would mix their faulty pairs: run one at a time")
     torch.set_num_threads(args.threads)
     scales = [float(x) for x in args.scales.split(",")]
     model, ck = load_model(args.weights)

@@ -422,9 +422,14 @@ def test_a_change_of_view_is_not_dropped_and_bad_frames_are_dropped_two_at_most(
     assert not fe.last_stats.dropped and fe.last_stats.is_keyframe
     fe = ClassicFrontend(world.cameras)
     fe.process(frames[0])
-    dropped = [fe.process(_degraded(frames[i], "dark", i)) is not None and fe.last_stats.dropped for i in (1, 2, 3)]
+    dropped = []
+    for i in (1, 2, 3):
+        fe.process(_degraded(frames[i], "dark", i))
+        dropped.append(fe.last_stats.dropped)
     assert dropped == [True, True, False]  # max_dropped_frames = 2: the third is taken as it is
     assert fe.last_stats.is_keyframe  # ... and, its tracks lost, starts over
+    fe.process(frames[4])  # lit again: sound against the lit reference, so taken though its tracks die
+    assert not fe.last_stats.dropped and fe.last_stats.is_keyframe
     off = ClassicFrontend(world.cameras, ClassicFrontendConfig(drop_survival=0.0))
     off.process(frames[0])
     off.process(_degraded(frames[1], "dark"))
@@ -433,3 +438,29 @@ def test_a_change_of_view_is_not_dropped_and_bad_frames_are_dropped_two_at_most(
                 dict(max_dropped_frames=-1)):
         with pytest.raises(ValueError):
             ClassicFrontendConfig(**bad).validate()
+
+
+def test_after_a_dropped_frame_tracks_are_predicted_over_two_intervals():
+    frames, world, _ = _render(seed=3, motion="fast", stereo=False, n=6)
+    fe = ClassicFrontend(world.cameras[:1])
+    for f in frames[:3]:
+        fe.process(f)
+    uv, flow = fe._uv.copy(), fe._flow.copy()
+    known = np.isfinite(flow[:, 0])
+    assert known.sum() > 50
+    one = fe._predict()
+    fe.process(_degraded(frames[3], "bright"))
+    assert fe.last_stats.dropped and np.array_equal(fe._uv, uv)
+    two = fe._predict()  # two frame intervals from the last usable image
+    assert np.allclose(two[known], uv[known] + 2 * flow[known], atol=1e-4)
+    assert np.allclose(one[known], uv[known] + flow[known], atol=1e-4)
+    fe.process(frames[4])  # tracked over two intervals of fast motion
+    assert not fe.last_stats.dropped and fe.last_stats.alive > 0.6 * fe.last_stats.tracked_in
+    kept = np.isfinite(fe._flow[:, 0])
+    fe_ref = ClassicFrontend(world.cameras[:1])  # the same frames without the bad one
+    for f in frames[:3] + frames[4:5]:
+        fe_ref.process(f)
+    common, a, b = np.intersect1d(fe._ids[kept], fe_ref._ids, return_indices=True)
+    # the flow kept is per interval again (half the two-interval displacement), as the reference's over frames 2-4
+    assert len(common) > 30
+    assert np.median(np.linalg.norm(fe._flow[kept][a] - fe_ref._flow[b] / 2, axis=1)) < 0.5

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dvi_common.data.types import PinholeCamera
-from dvi_common.image_quality import image_quality, looks_degraded
+from dvi_common.image_quality import DegradedFrameGate, image_quality, looks_degraded
 from dvi_common.synth.generator import SynthConfig, SyntheticWorld
 from dvi_common.synth.image_faults import FAULT_MODES, degrade
 from frontend.dvi_frontend import DviFrontend, DviFrontendConfig
@@ -49,8 +49,8 @@ def test_the_learned_frontend_passes_over_degraded_frames_two_at_most():
     kept = [fe.add_frame(i, 0.05 * i, _spoil(frames[i], "dark", i)) for i in (1, 2, 3)]
     assert kept == [False, False, True]  # the third in a row is taken as it is (keyframe_flow 0: a keyframe)
     assert fe.skipped_total == 2 and [k.frame for k in fe.keyframes] == [0, 3]
-    # the reference is now the dark frame 3, so the lit frame 4 is the odd one: passed over too (bounded the same way)
-    assert fe.add_frame(4, 0.2, frames[4]) is False and fe.skipped_total == 3
+    # frame 3 was taken only because of the cap: the lit frame 4 looks sound against the lit reference, so it is taken
+    assert fe.add_frame(4, 0.2, frames[4]) and fe.skipped_total == 2
     off = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, max_skipped_frames=0))
     off.add_frame(0, 0.0, frames[0])
     assert off.add_frame(1, 0.05, _spoil(frames[1], "blur")) and off.skipped_total == 0
@@ -67,3 +67,21 @@ def test_a_passed_over_frame_leaves_the_graph_as_it_was(mode):
     assert fe.add_frame(2, 0.1, _spoil(frames[2], mode)) is False
     assert set(fe.hidden) == edges and fe.keyframe_flow is None
     assert fe.add_frame(3, 0.15, frames[3]) and fe.keyframes[-1].frame == 3
+
+
+def test_the_gate_costs_no_good_frame_after_a_burst_and_takes_a_lasting_change_of_light():
+    lit = image_quality(_flight("slow", 1, size=QUALITY_SIZE)[0])
+    dark = image_quality(_spoil(_flight("slow", 1, size=QUALITY_SIZE)[0], "dark"))
+    gate = DegradedFrameGate(max_run=2)
+    burst = [gate.pass_over(q) for q in [lit, dark, dark, dark, lit, lit]]
+    assert burst == [False, True, True, False, False, False]  # 2 passed over, the 3rd taken, then lit again at once
+    assert gate.total == 2 and gate.reference == lit and gate.forced is None
+    gate = DegradedFrameGate(max_run=2)
+    lasting = [gate.pass_over(q) for q in [lit, dark, dark, dark, dark, dark]]
+    assert lasting == [False, True, True, False, False, False] and gate.reference == dark
+    assert not DegradedFrameGate(max_run=0).pass_over(dark) and DegradedFrameGate().pass_over(lit) is False
+    gate = DegradedFrameGate()
+    gate.pass_over(lit)
+    assert gate.pass_over(dark, suspect=False) is False and gate.reference == lit  # taken, the reference kept
+    with pytest.raises(ValueError):
+        DegradedFrameGate(max_run=-1)

@@ -40,6 +40,18 @@ def test_sequential_stereo_run(synth_seq, tmp_path):
     assert m["window"] == opt.window and m["yaw_rmse_deg"] is not None and 0.0 <= m["yaw_rmse_deg"] < 180.0
     assert m["frames"] > 0.4 * len(seq)  # frames before the visual-inertial initialisation have no pose
     assert m["ate_rmse"] < 0.1, m
+    assert m["degraded_frames_set_aside"] == 0  # a clean render: no frame dropped
+
+
+def test_degraded_frames_are_dropped_and_counted(synth_seq, tmp_path):
+    from dvi_common.synth.image_faults import fault_asl_frames
+
+    faults = fault_asl_frames(synth_seq, tmp_path / "faulted", 0.1, seed=1, spared_start_s=2.0)
+    seq = EurocSequence(tmp_path / "faulted")
+    opt = RunOptions(sensors="mono-imu", solver="lm")
+    m = evaluate_run(seq, tmp_path / "run", opt, run_sequential(seq, tmp_path / "run", opt), sequential=True)
+    assert len(faults) == 20 and 0.7 * len(faults) <= m["degraded_frames_set_aside"] <= len(faults)
+    assert m["ate_rmse"] < 0.1, m
 
 
 def test_three_processes_over_zenoh(synth_seq, tmp_path):
@@ -49,6 +61,7 @@ def test_three_processes_over_zenoh(synth_seq, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout.strip().splitlines()[-1])
     assert m["mode"] == "processes" and set(m["peak_rss_mb"]) == {"player", "frontend", "backend"}
+    assert m["degraded_frames_set_aside"] == 0  # read from the frontend process's report
     assert m["ate_rmse"] < 0.1, m
     traj = read_tum(out / "trajectory.tum")
     assert np.all(np.diff(traj.t) > 0)

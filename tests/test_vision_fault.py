@@ -104,7 +104,6 @@ def test_a_training_step_draws_the_degraded_frame_and_a_resume_keeps_the_option(
 def test_clip_evaluation_reports_the_frames_a_degraded_one_leaves(tmp_path):
     import torch
 
-    from frontend import lie_torch as lie
     from frontend.evaluate_clips import ClipEvalSettings, evaluate_clips, pose_err_without_frame, synthetic_clips
     from frontend.net.config import TINY_NET
     from frontend.net.model import DVINet
@@ -115,7 +114,6 @@ def test_clip_evaluation_reports_the_frames_a_degraded_one_leaves(tmp_path):
     assert pose_err_without_frame(G, G_gt, 2, 3) == pytest.approx(0.0, abs=1e-7)
     assert pose_err_without_frame(G, G_gt, 2, 2) == pytest.approx(0.5, rel=1e-6)
     assert np.isnan(pose_err_without_frame(G, G_gt, 3, 3))
-    assert lie.inv(G).shape == G.shape
     s = ClipEvalSettings(clips=2, frames=4, iters=2, width=64, height=48, edge_radius=1, vision_fault=1.0)
     clips = synthetic_clips(s)
     torch.manual_seed(0)
@@ -171,3 +169,19 @@ def test_a_faulted_sequence_copy_degrades_its_drawn_frames_only(tmp_path):
     (src_data / "1500000000.png").write_bytes(b"not a png")  # a corrupt image drawn for a fault: a clear error
     with pytest.raises(ValueError, match="readable"):
         fault_asl_frames(tmp_path / "src", tmp_path / "corrupt", 1.0)
+
+
+def test_the_defect_draws_are_pinned():
+    """A change to the defects or their draws would silently change the vision_fault training data of a resumed
+    run (checkpoints/stage1_320l_vf was trained on these): the frames and modes drawn for six held-out seeds,
+    and each defect's output on a fixed image, are pinned (statistics, not bytes: filters may round differently
+    on other CPUs)."""
+    drawn = [(c.vision_fault_frame, c.vision_fault_mode) for c in
+             (synthetic_clip(seed, 96, 64, n_fixed=1, with_imu=True, vision_fault=1.0)
+              for seed in range(10_000_000, 10_000_006))]
+    assert drawn == [(6, "blur"), (4, "bright"), (5, "dark"), (1, "dark"), (5, "blur"), (1, "blur")]
+    img = np.random.default_rng(0).uniform(0.1, 0.6, (48, 64)).astype(np.float32)
+    pinned = {"blur": (0.348826, 0.064238), "dark": (0.028391, 0.015914), "bright": (0.93262, 0.141794)}
+    for mode, (mean, std) in pinned.items():
+        out = degrade(img, mode, np.random.default_rng(1))
+        assert float(out.mean()) == pytest.approx(mean, abs=2e-5) and float(out.std()) == pytest.approx(std, abs=2e-5)

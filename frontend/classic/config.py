@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from dvi_common.image_quality import BRIGHTNESS_RATIO, SHARPNESS_RATIO
+from dvi_common.image_quality import BRIGHTNESS_RATIO, MAX_PASSED_OVER, SHARPNESS_RATIO
 
 GEOMETRIC_CHECKS = ("fundamental", "essential", "none")
 
@@ -103,7 +103,7 @@ class ClassicFrontendConfig:
     drop_brightness_ratio: float = BRIGHTNESS_RATIO
     drop_sharpness_ratio: float = SHARPNESS_RATIO
     drop_min_tracks: int = 20
-    max_dropped_frames: int = 2
+    max_dropped_frames: int = MAX_PASSED_OVER
 
     stream_id: str = "classic_frontend"
 

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from dvi_common.data.types import Frame, PinholeCamera
-from dvi_common.image_quality import ImageQuality, image_quality, looks_degraded
+from dvi_common.image_quality import DegradedFrameGate, image_quality
 from dvi_common.payloads import Header, TrackedFeaturesPayload
 
 from .config import ClassicFrontendConfig
@@ -114,8 +114,8 @@ class ClassicFrontend:
         self._flow = np.zeros((0, 2), np.float32)  # last frame-to-frame displacement per track, NaN if new
         self._next_id = 0
         self._seq = 0
-        self._dropped_run = 0  # consecutive frames dropped since the last usable image
-        self._prev_quality: ImageQuality | None = None  # of the last usable image
+        cfg = self.config
+        self._gate = DegradedFrameGate(cfg.max_dropped_frames, cfg.drop_brightness_ratio, cfg.drop_sharpness_ratio)
         self._keyframes = KeyframeSelector(self.config)
         self.last_stats: FrameStats | None = None
         self.totals: dict[str, int] = {k: 0 for k in COUNT_FIELDS + ("frames", "keyframes", "dropped")}
@@ -162,7 +162,7 @@ class ClassicFrontend:
         stats.rejected_geometry = int((~geo_ok).sum())
         idx = idx[geo_ok]
         # per frame interval: after dropped frames the previous image is that many intervals older
-        self._flow = ((uv[idx] - uv_prev[idx]) / (1 + self._dropped_run)).astype(np.float32)
+        self._flow = ((uv[idx] - uv_prev[idx]) / (1 + self._gate.run)).astype(np.float32)
         self._ids, self._uv, self._disparity = self._ids[idx], uv[idx], self._disparity[idx]
 
     def _predict(self) -> np.ndarray | None:
@@ -178,7 +178,7 @@ class ClassicFrontend:
         known = np.isfinite(flow[:, 0])
         if not known.any():
             return None
-        flow *= 1 + self._dropped_run  # from the last usable image: that many frame intervals more
+        flow *= 1 + self._gate.run  # from the last usable image: that many frame intervals more
         new = np.flatnonzero(~known)
         if len(new):
             kuv, kflow = self._uv[known], flow[known]
@@ -227,8 +227,8 @@ class ClassicFrontend:
                 ``frame.t``); None numbers the frames 0, 1, ...
         Returns:
             TrackedFeaturesPayload with ``track_ids`` (M,) int64 in increasing order, ``uv_left`` (M,2) and
-            ``uv_right`` (M,2, NaN without a match) float32 pixels, ``is_keyframe``. Per-frame counts are in
-            :attr:`last_stats`.
+            ``uv_right`` (M,2, NaN without a match) float32 pixels, ``is_keyframe``; a dropped frame (see the
+            module notes) gives M = 0 and no keyframe. Per-frame counts are in :attr:`last_stats`.
         """
         self.check_frame(frame)  # before any state changes: a refused frame leaves the tracker as it was
         if header is None or isinstance(header, (int, np.integer)):
@@ -241,10 +241,8 @@ class ClassicFrontend:
         before = self._ids, self._uv, self._disparity, self._flow
         self._track(left, stats)
         stats.alive = len(self._ids)
-        quality = image_quality(left)
-        if self._unusable(stats, quality):
+        if self._gate.pass_over(image_quality(left), suspect=self._collapsed(stats)):
             self._ids, self._uv, self._disparity, self._flow = before
-            self._dropped_run += 1
             stats.dropped = True
             log.info("frame %d dropped: %d of %d tracks survived it (a blurred or badly exposed image?)",
                      frame.index, stats.alive, stats.tracked_in)
@@ -252,8 +250,6 @@ class ClassicFrontend:
             empty = np.zeros((0, 2), np.float32)
             return TrackedFeaturesPayload(header, frame.index, float(frame.t), False, np.zeros(0, np.int64), empty,
                                           empty.copy())
-        self._dropped_run = 0
-        self._prev_quality = quality
         decision = self._keyframes.decide(frame.t, self._ids, self._uv)
         self._replenish(left, stats, force=decision.is_keyframe)
         stats.total = len(self._ids)
@@ -270,13 +266,12 @@ class ClassicFrontend:
         return TrackedFeaturesPayload(header, frame.index, float(frame.t), decision.is_keyframe,
                                       self._ids.copy(), self._uv.copy(), uv_right.astype(np.float32))
 
-    def _unusable(self, stats: FrameStats, quality: ImageQuality) -> bool:
-        """Whether the frame just tracked lost most tracks at once because its image, not the view, is bad."""
+    def _collapsed(self, stats: FrameStats) -> bool:
+        """Whether the frame just tracked lost most of its arriving tracks at once (a suspect for the gate,
+        which then asks whether its image, not the view, is what changed)."""
         cfg = self.config
-        if not (cfg.drop_survival > 0 and self._prev_quality is not None and self._dropped_run < cfg.max_dropped_frames
-                and stats.tracked_in >= cfg.drop_min_tracks and stats.alive < cfg.drop_survival * stats.tracked_in):
-            return False
-        return looks_degraded(quality, self._prev_quality, cfg.drop_brightness_ratio, cfg.drop_sharpness_ratio)
+        return (cfg.drop_survival > 0 and stats.tracked_in >= cfg.drop_min_tracks
+                and stats.alive < cfg.drop_survival * stats.tracked_in)
 
     def _count(self, stats: FrameStats) -> None:
         self.last_stats = stats
