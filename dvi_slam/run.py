@@ -254,15 +254,16 @@ def evaluate_run(seq, out: Path, opt: RunOptions, timing: dict, sequential: bool
                "sequence_duration_s": round(duration, 3),
                "rtf": round(timing["wall_s"] / duration, 4) if duration > 0 else None}
     rss = {}
+    set_aside = timing.get("degraded_frames_set_aside")  # frames the frontend dropped / passed over as degraded
     for name in PROCESS_NAMES:
         f = out / PROCESS_REPORT.format(name)
         if f.is_file():
             report = json.loads(f.read_text())
             rss[name] = report["peak_rss_mb"]
-            if name == "frontend" and "degraded_frames_set_aside" in report:
-                timing = {**timing, "degraded_frames_set_aside": report["degraded_frames_set_aside"]}
-    if "degraded_frames_set_aside" in timing:  # frames the frontend dropped / passed over as degraded images
-        metrics["degraded_frames_set_aside"] = int(timing["degraded_frames_set_aside"])
+            if name == "frontend":  # processes mode: the frontend process counted them
+                set_aside = report.get("degraded_frames_set_aside", set_aside)
+    if set_aside is not None:
+        metrics["degraded_frames_set_aside"] = int(set_aside)
     if sequential:
         import resource
 

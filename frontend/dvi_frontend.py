@@ -8,9 +8,9 @@ estimate induces, runs the multi-head update and returns a :class:`DenseFactorPa
 Keyframes: a frame becomes one when the network's flow to the last keyframe (one update at zero motion,
 DROID's motion filter) averages more than ``keyframe_flow`` grid pixels. A frame much darker, brighter or
 blurrier than the last frame taken (:class:`dvi_common.image_quality.DegradedFrameGate`) is passed over, at
-most ``max_skipped_frames`` in a row: its flow would be guessed, and as a keyframe it would feed every edge into it. A new keyframe gets edges in
-both directions to the ``radius`` previous ones; edges to keyframes outside the backend's window (or to
-sources it froze) are dropped.
+most ``max_skipped_frames`` in a row: its flow would be guessed, and as a keyframe it would feed every edge
+into it. A new keyframe gets edges in both directions to the ``radius`` previous ones; edges to keyframes
+outside the backend's window (or to sources it froze) are dropped.
 """
 
 from __future__ import annotations

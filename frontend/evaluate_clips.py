@@ -17,12 +17,11 @@ from dvi_common.geometry import GRAVITY_MAGNITUDE, interpolate_poses
 from .brightness import BRIGHTNESS_MODES, RENDERED_BRIGHTNESS_BAND, apply_gain, brightness_gain, trained_brightness_band
 from .clip_solver import run_clip
 from .dba import FM_BASIN_PX, DbaSettings
-from . import lie_torch as lie
 from .lie_torch import so3_exp, so3_log
 from .net.model import ENCODER_STRIDE
 from .projective import coords_grid
 from .train.data import HELD_OUT_SEED_START, ClipTensors, add_imu_terms, make_clip_tensors, synthetic_clip
-from .train.losses import flow_epe, free_pose_translation_error
+from .train.losses import camera_centre_errors, flow_epe, free_pose_translation_error
 
 DEFAULT_FRAME_STEP = 2
 
@@ -267,7 +266,7 @@ def median_ratio(terms: list[tuple[float, float]]) -> float | None:
 def pose_err_without_frame(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: int, frame: int) -> float:
     """Mean camera-centre error (m) of the free frames other than ``frame`` (a degraded one), poses
     camera-from-world (N,4,4); nan when no other frame is free."""
-    err = (lie.inv(G)[:, :3, 3] - lie.inv(G_gt)[:, :3, 3]).norm(dim=-1)
+    err = camera_centre_errors(G, G_gt)
     keep = [k for k in range(n_fixed, G.shape[0]) if k != frame]
     return float(err[keep].mean()) if keep else float("nan")
 

@@ -2,10 +2,11 @@
 
 Per frame: track the live features from the previous left image (forward-backward and epipolar checks),
 decide the keyframe from the tracks, top up with new corners, match every feature into the right image,
-and emit a :class:`~dvi_common.payloads.TrackedFeaturesPayload`. A frame where most tracks die at once and whose
-image is much darker, brighter or blurrier than the last usable one is dropped instead: it emits no features, and the next frame tracks from
-the last usable image, so one bad image does not cut every track (the backend carries the frame on the IMU). Everything is a pure function of the
-frames seen so far (OpenCV's RANSAC uses a fixed seed), so a rerun gives identical payloads.
+and emit a :class:`~dvi_common.payloads.TrackedFeaturesPayload`. A frame where most tracks die at once and
+whose image is much darker, brighter or blurrier than the last usable one is dropped instead: it emits no
+features, and the next frame tracks from the last usable image, so one bad image does not cut every track
+(the backend carries the frame on the IMU). Everything is a pure function of the frames seen so far
+(OpenCV's RANSAC uses a fixed seed), so a rerun gives identical payloads.
 """
 
 from __future__ import annotations

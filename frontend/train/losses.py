@@ -40,11 +40,14 @@ def relative_pose_error(G: torch.Tensor, G_gt: torch.Tensor, ii, jj) -> tuple[to
     return D[:, :3, 3].norm(dim=-1), lie.so3_log(D[:, :3, :3]).norm(dim=-1)
 
 
+def camera_centre_errors(G: torch.Tensor, G_gt: torch.Tensor) -> torch.Tensor:
+    """(N,) camera-centre error (m) of each frame, poses camera-from-world (N,4,4)."""
+    return (lie.inv(G)[:, :3, 3] - lie.inv(G_gt)[:, :3, 3]).norm(dim=-1)
+
+
 def free_pose_translation_error(G: torch.Tensor, G_gt: torch.Tensor, n_fixed: int) -> torch.Tensor:
     """Mean camera-centre error (m) of the free frames (absolute, the gauge is fixed by the first poses)."""
-    c = lie.inv(G)[n_fixed:, :3, 3]
-    c_gt = lie.inv(G_gt)[n_fixed:, :3, 3]
-    return (c - c_gt).norm(dim=-1).mean()
+    return camera_centre_errors(G, G_gt)[n_fixed:].mean()
 
 
 def flow_epe(coords: torch.Tensor, coords_gt: torch.Tensor, valid_gt: torch.Tensor) -> torch.Tensor:
