@@ -17,7 +17,9 @@ from pathlib import Path
 from dvi_common.errors import DataError
 from frontend.brightness import BRIGHTNESS_MODES
 
-from .learned_options import add_learned_run_options
+from frontend.shipped_weights import SHIPPED, UNTRAINED, weights_arg
+
+from .learned_options import WEIGHTS_HELP, add_learned_run_options
 from .resolution import parse_resolution
 
 EXIT_BAD_INPUT = 2
@@ -277,6 +279,8 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     from frontend.onnx_runtime import export_onnx
     from frontend.train.trainer import load_model
 
+    if args.weights is None:
+        raise DataError(f"export-onnx: --weights {UNTRAINED} has nothing to export; give a checkpoint")
     model, ck = load_model(args.weights)
     tc = ck.get("train_config", {})
     enc, upd = export_onnx(model, args.out, tc.get("height", DVI_RESOLUTION[1]), tc.get("width", DVI_RESOLUTION[0]))
@@ -437,7 +441,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.system == "dvi":
         sensors = args.sensors or "mono-imu"
         argv = ["--system", "dvi", "--window", "8", "--out", str(out / f"run_dvi_{sensors}_{args.solver}")]
-        argv += ["--weights", args.weights] if args.weights else []
+        argv += ["--weights", args.weights or UNTRAINED]  # resolved by the parser: a path, or None (untrained)
         argv += ["--resolution", resolution_text(args.resolution)] if args.resolution else []
         argv += ["--precision", args.precision]
         argv += ["--keyframe-flow", str(args.keyframe_flow)] if args.keyframe_flow is not None else []
@@ -529,14 +533,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--solver", choices=["isam2", "lm"], default="isam2")
     d.add_argument("--resolution", type=parse_resolution, default=None,
                    help="dvi: WxH the network runs at (default: twice its training size)")
-    add_learned_run_options(d, ("weights", "precision", "keyframe_flow"),
-                            weights_help="dvi: network checkpoint (the shipped one: checkpoints/stage2_320l/last.pt)")
+    add_learned_run_options(d, ("weights", "precision", "keyframe_flow"))
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_demo)
 
     c = sub.add_parser("eval-clips", help="network + DBA mirror on 7-frame clips with ground truth")
     c.add_argument("dataset", help="dataset folder, or 'synthetic' for held-out generator seeds")
-    c.add_argument("--weights", default=None, help="checkpoint (.pt); default: an untrained network")
+    c.add_argument("--weights", type=weights_arg, default=SHIPPED, help=WEIGHTS_HELP.removeprefix("dvi: "))
     c.add_argument("--clips", type=int, default=8)
     c.add_argument("--iters", type=int, default=15)
     c.add_argument("--frame-step", type=int, default=2, help="dataset frames between clip frames")
@@ -577,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
                                              "images: exact flow and poses without depth")
     o.add_argument("source", help="EuRoC ASL folder whose camera stands still (e.g. the shipped V1_01 excerpt; "
                                   "see --single-frame), or 'synthetic' for views rendered in held-out worlds")
-    o.add_argument("--weights", default=None, help="checkpoint (.pt); default: an untrained network")
+    o.add_argument("--weights", type=weights_arg, default=SHIPPED, help=WEIGHTS_HELP.removeprefix("dvi: "))
     o.add_argument("--clips", type=int, default=8)
     o.add_argument("--iters", type=int, default=15)
     o.add_argument("--seed", type=int, default=0, help="draws the rotations: the same seed pairs two sources' clips")
@@ -603,13 +606,14 @@ def build_parser() -> argparse.ArgumentParser:
     o.set_defaults(func=cmd_eval_rotation)
 
     x = sub.add_parser("export-onnx", help="export a checkpoint's encoders and update operator to ONNX")
-    x.add_argument("--weights", required=True)
+    x.add_argument("--weights", type=weights_arg, default=SHIPPED,
+                   help=f"checkpoint (.pt) or {SHIPPED} (default: the packaged weights)")
     x.add_argument("--out", required=True, help="folder for encoder.onnx and update.onnx")
     x.set_defaults(func=cmd_export_onnx)
 
     v = sub.add_parser("confidence", help="w^r / w^f maps per iteration and their mean against iteration")
     v.add_argument("dataset", help="dataset folder, or 'synthetic'")
-    v.add_argument("--weights", default=None)
+    v.add_argument("--weights", type=weights_arg, default=SHIPPED, help=WEIGHTS_HELP.removeprefix("dvi: "))
     v.add_argument("--iters", type=int, default=15)
     v.add_argument("--clips", type=int, default=1, help="clips to average the curve over (maps: the first)")
     v.add_argument("--split", choices=["held-out", "validation"], default="held-out",

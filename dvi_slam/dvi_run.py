@@ -61,7 +61,7 @@ def load_network(weights: str | None, onnx_dir: str | None = None, precision: st
         raise DataError("--onnx needs --weights too (the checkpoint holds the network's configuration)")
     bf16 = resolve_precision(precision, onnx_dir) == "bf16"
     if weights is None:
-        log.warning("no --weights: running an untrained network (results are meaningless)")
+        log.warning("--weights untrained: running a randomly initialised network (results are meaningless)")
         torch.manual_seed(0)
         model, train_cfg = DVINet().eval(), {}
     else:

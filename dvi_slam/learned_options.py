@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 
 from frontend.brightness import BRIGHTNESS_MODES
+from frontend.shipped_weights import SHIPPED, UNTRAINED, weights_arg
 
 INFERENCE_PRECISIONS = ("fp32", "bf16", "auto")
 """``--precision`` of the learned frontend: the network's layers in float32, under bfloat16 autocast, or bf16
@@ -18,6 +19,10 @@ where the CPU has native kernels (``auto``); see :func:`dvi_slam.dvi_run.load_ne
 LEARNED_RUN_OPTIONS = ("weights", "onnx", "precision", "iterations", "keyframe_flow", "brightness",
                        "global_iterations")
 """Every option :func:`add_learned_run_options` can declare, by its ``args`` attribute name."""
+
+
+WEIGHTS_HELP = (f"dvi: network checkpoint (.pt), {SHIPPED} (default: the weights packaged with dvi-slam, "
+                f"frontend/shipped_weights.py) or {UNTRAINED} (random weights, for tests and timing)")
 
 
 def nonnegative_float(s: str) -> float:
@@ -33,8 +38,7 @@ def nonnegative_float(s: str) -> float:
 
 def _declare(p: argparse.ArgumentParser, name: str, weights_help: str | None) -> None:
     if name == "weights":
-        p.add_argument("--weights", default=None,
-                       help=weights_help or "dvi: network checkpoint (default: untrained)")
+        p.add_argument("--weights", type=weights_arg, default=SHIPPED, help=weights_help or WEIGHTS_HELP)
     elif name == "onnx":
         p.add_argument("--onnx", default=None,
                        help="dvi: run the network on onnxruntime from this export folder (dvi-slam export-onnx; "

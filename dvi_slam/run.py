@@ -21,6 +21,7 @@ import numpy as np
 
 from dvi_common.errors import DataError
 from dvi_common.trajectory_io import STATES_FILE, TumWriter, read_states, read_tum, write_keyframes
+from frontend.shipped_weights import UNTRAINED
 
 from .processes import DEFAULT_RESOLUTION, PROCESS_REPORT
 from .resolution import resolution_text
@@ -57,7 +58,7 @@ class RunOptions:
     idle_timeout_s: float = 60.0
     realtime: float = 0.0
     max_frames: int | None = None
-    weights: str | None = None  # dvi: network checkpoint
+    weights: str | None = None  # dvi: network checkpoint path; None: an untrained network
     iterations: int = 4  # dvi: network + backend iterations per keyframe
     onnx: str | None = None  # dvi: onnxruntime export folder
     global_iterations: int = 0  # dvi: iterations of the global (VI-SLAM) phase after the run
@@ -104,7 +105,8 @@ def process_argv(dataset: str, out: Path, opt: RunOptions, ns: str, ep: dict[str
                            "--system", opt.system] + ([] if opt.zero_motion else ["--no-zero-motion"]),
         "frontend": base + ["--listen", ep["frontend"], "--connect", ep["backend"], "--system", opt.system]
         + (["--iterations", str(opt.iterations)] if opt.system == "dvi" else [])
-        + (["--weights", opt.weights] if opt.weights else [])
+        # always named: the frontend's own default is the shipped weights, not a run's "untrained" (None)
+        + (["--weights", opt.weights or UNTRAINED] if opt.system == "dvi" else [])
         + (["--onnx", opt.onnx] if opt.onnx else [])
         + (["--precision", opt.precision, "--brightness", opt.brightness] if opt.system == "dvi" else [])
         + (["--keyframe-flow", str(opt.keyframe_flow)] if opt.system == "dvi" and opt.keyframe_flow is not None

@@ -30,7 +30,7 @@ def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: 
          keyframe_flow: float | None = None) -> dict:
     cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
            "--json"]
-    if system == "dvi" and weights:
+    if system == "dvi":
         cmd += ["--weights", weights]
     if system == "dvi" and keyframe_flow is not None:
         cmd += ["--keyframe-flow", str(keyframe_flow)]
@@ -41,7 +41,8 @@ def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--weights", default=None, help="DVI network checkpoint (default: untrained)")
+    ap.add_argument("--weights", default="shipped",
+                    help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--out", default="logs/compare.json")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)

@@ -44,7 +44,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recording", default=str(DEFAULT_RECORDING))
     ap.add_argument("--camera-yaml", default=str(DEFAULT_CAMERA_YAML))
-    ap.add_argument("--weights", default=None, help="DVI network checkpoint (default: untrained)")
+    ap.add_argument("--weights", default="shipped",
+                    help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--duration", type=float, default=None, help="seconds of the recording (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="room seed")
     ap.add_argument("--no-dvi", action="store_true", help="only the classic system")
@@ -73,7 +74,7 @@ def main() -> None:
     for system, sensors, solver in runs:
         cmd = ["run", str(ds), "--system", system, "--sensors", sensors, "--solver", solver, "--sequential", "--out",
                str(Path(args.work) / f"run_{ds.name}_{system}_{sensors}_{solver}"), "--json"]
-        if system == "dvi" and args.weights:
+        if system == "dvi":
             cmd += ["--weights", args.weights]
         if system == "dvi" and args.keyframe_flow is not None:
             cmd += ["--keyframe-flow", str(args.keyframe_flow)]

@@ -1,0 +1,33 @@
+"""Write the packaged network weights (``frontend/weights/dvi_default.pt``) from a training checkpoint.
+
+The file holds the checkpoint's weight average, its network and training configurations and its provenance
+(:func:`frontend.shipped_weights.write_inference_checkpoint`); it is what ``--weights shipped``, the default
+of every learned command, loads. Re-run it whenever the shipped checkpoint changes, and change
+``frontend.shipped_weights.SHIPPED_SOURCE`` with it (a test compares the two):
+
+    python launch_scripts/ship_weights.py checkpoints/stage2_320l/last.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from importlib import resources
+from pathlib import Path
+
+from frontend.shipped_weights import SHIPPED_FILE, write_inference_checkpoint
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", help="training checkpoint (.pt), named relative to the repository root")
+    ap.add_argument("--out", default=None, help=f"default: the package's weights/{SHIPPED_FILE}")
+    args = ap.parse_args()
+    out = Path(args.out) if args.out else Path(str(resources.files("frontend") / "weights" / SHIPPED_FILE))
+    provenance = write_inference_checkpoint(args.checkpoint, out, source_name=args.checkpoint)
+    print(json.dumps({"out": str(out), "bytes": out.stat().st_size, **provenance}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
