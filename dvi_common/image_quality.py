@@ -39,11 +39,16 @@ def image_quality(image: np.ndarray) -> ImageQuality:
     return ImageQuality(float(img.mean()), float(np.sqrt(gx * gx + gy * gy).mean()))
 
 
+def exposure_jump(q: ImageQuality, reference: ImageQuality, brightness_ratio: float = BRIGHTNESS_RATIO) -> bool:
+    """Whether ``q``'s mean grey level differs from ``reference``'s by more than ``brightness_ratio``, either way."""
+    exposure = max(q.mean_grey, 1.0) / max(reference.mean_grey, 1.0)  # grey levels: a black frame is 1, not 0
+    return not 1.0 / brightness_ratio <= exposure <= brightness_ratio
+
+
 def looks_degraded(q: ImageQuality, reference: ImageQuality, brightness_ratio: float = BRIGHTNESS_RATIO,
                    sharpness_ratio: float = SHARPNESS_RATIO) -> bool:
     """Whether ``q`` is much darker, brighter or blurrier than ``reference`` (the last usable image)."""
-    exposure = max(q.mean_grey, 1.0) / max(reference.mean_grey, 1.0)  # grey levels: a black frame is 1, not 0
-    return not 1.0 / brightness_ratio <= exposure <= brightness_ratio or q.sharpness < sharpness_ratio * reference.sharpness
+    return exposure_jump(q, reference, brightness_ratio) or q.sharpness < sharpness_ratio * reference.sharpness
 
 
 class DegradedFrameGate:
@@ -65,6 +70,7 @@ class DegradedFrameGate:
         self.forced: ImageQuality | None = None
         self.run = 0  # frames passed over since the last one taken
         self.total = 0
+        self.light_changed = False  # the last frame taken confirmed a lasting change of light (see pass_over)
 
     def degraded(self, q: ImageQuality) -> bool:
         """Whether ``q`` looks degraded against the reference (and against a forced frame, if one is held)."""
@@ -75,8 +81,16 @@ class DegradedFrameGate:
 
     def pass_over(self, q: ImageQuality, suspect: bool = True) -> bool:
         """Decide on the next frame: True to pass it over (it looks degraded, ``suspect`` holds and the run has
-        room), False to take it (the references move on)."""
+        room), False to take it (the references move on).
+
+        ``light_changed`` then says whether the frame taken is the second of a lasting change of light: it looks
+        sound against the forced frame before it, and its mean grey level is more than ``brightness_ratio`` off
+        the old reference's. Until then a forced
+        frame may be the last of a burst; after it, whatever was fixed from the old light (the learned
+        frontend's brightness gain) is stale. A first frame that was itself degraded (a camera's auto-exposure
+        still settling) shows up the same way, ``max_run + 2`` frames later."""
         degraded = self.degraded(q)
+        self.light_changed = False
         if degraded and suspect and self.run < self.max_run:
             self.run += 1
             self.total += 1
@@ -84,6 +98,7 @@ class DegradedFrameGate:
         if degraded:
             self.forced = q
         else:
+            self.light_changed = self.forced is not None and exposure_jump(q, self.reference, self.brightness_ratio)
             self.reference, self.forced = q, None
         self.run = 0
         return False

@@ -10,7 +10,9 @@ rotation"). So a learned run scales each sequence
 by one gain, fixed from its first frame, that brings a mean brightness outside the trained band to the
 band's nearer edge; inside the band the images pass as they are (so runs on our renders are unchanged).
 One gain per sequence (not per frame) keeps the brightness constancy between frames that the correlation
-and the feature-metric residual rely on.
+and the feature-metric residual rely on. The learned frontend fixes it again only after a lasting change of
+light (:class:`dvi_common.image_quality.DegradedFrameGate`), so a badly exposed first frame does not set it
+for the whole run.
 """
 
 from __future__ import annotations

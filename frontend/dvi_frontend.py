@@ -67,8 +67,9 @@ class DviFrontendConfig:
         global_iterations: iterations of the global (VI-SLAM) phase at the end of the run (0: VIO only);
         spatial_max_flow, spatial_per_keyframe: spatial edges of the global frame graph.
         brightness_band: (low, high) mean brightness the network was trained on: the first frame fixes one
-            gain for the run that brings it into the band (:mod:`frontend.brightness`); None: images as
-            delivered.
+            gain for the run that brings it into the band (:mod:`frontend.brightness`), fixed again when the
+            degraded-frame gate confirms a lasting change of light (a badly exposed first frame among them);
+            None: images as delivered.
     """
 
     keyframe_flow: float = KEYFRAME_FLOW_GRID_PX
@@ -133,7 +134,7 @@ class DviFrontend:
         self.archive: dict[int, _Keyframe] = {}  # every keyframe, with a global phase (no appearance kept)
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
-        self.gain: float | None = None  # the run's brightness gain, fixed by the first frame (brightness_band)
+        self.gain: float | None = None  # the brightness gain, fixed by the first frame (brightness_band)
         self.gate = DegradedFrameGate(self.cfg.max_skipped_frames)  # ValueError below 0
 
     @property
@@ -174,11 +175,13 @@ class DviFrontend:
             return False
         x = np.stack([np.ascontiguousarray(im, dtype=np.float32) / 255.0 for im in images])
         if self.cfg.brightness_band is not None:
-            if self.gain is None:
+            if self.gain is None or self.gate.light_changed:  # the light the gain was fixed by has gone
+                changed = self.gain is not None
                 self.gain = brightness_gain(float(x[0].mean()), self.cfg.brightness_band)
-                if self.gain != 1.0:
-                    log.info("brightness %.3f is outside the trained band %.2f-%.2f: images scaled by %.3f",
-                             float(x[0].mean()), *self.cfg.brightness_band, self.gain)
+                if self.gain != 1.0 or changed:
+                    log.info("frame %d: brightness %.3f%s, trained band %.2f-%.2f: images scaled by %.3f", frame,
+                             float(x[0].mean()), " after a lasting change of light" if changed else "",
+                             *self.cfg.brightness_band, self.gain)
             x = apply_gain(x, self.gain)
         x = torch.from_numpy(x)[:, None]
         enc = self.model.encode(x, appearance=self.cfg.feature_metric)

@@ -1,11 +1,14 @@
 """Whole-sequence robustness to degraded frames: each system on a copy of a sequence with a fraction of its
 camera frames blurred, under- or over-exposed (:func:`dvi_common.synth.image_faults.fault_asl_frames`),
 mono + IMU, LM windows, against the same sequence clean. Writes one JSON with every run's metrics and the
-faulted frames, and prints a Markdown table.
+faulted frames, and prints a Markdown table. ``--first-frames N --first-mode dark|bright|blur`` degrades the
+first N frames instead (a camera whose auto-exposure is still settling when the run starts).
 
     python launch_scripts/bench_frame_faults.py --dataset out/bench_compare/synth_slow_s0 \\
         --weights checkpoints/stage2_320l/last.pt --fraction 0.05 --out logs/frame_faults_slow_s0.json \\
         [--systems classic,dvi] [--no-clean] [--seed 0] [--work out/bench_frame_faults]
+    python launch_scripts/bench_frame_faults.py --dataset out/bench_compare/synth_slow_s0 --first-frames 1 \
+        --first-mode dark --out logs/vision_fault/first_frame_dark_slow_s0.json
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import shutil
 import time
 from pathlib import Path
 
-from dvi_common.synth.image_faults import fault_asl_frames
+from dvi_common.synth.image_faults import FAULT_MODES, fault_asl_frames, fault_first_frames
 from dvi_slam.bench import markdown_table, run_cli_json
 
 SPARED_START_S = 2.0
@@ -27,7 +30,7 @@ learned frontend also fixes its brightness gain from the first frame)."""
 def _run(dataset: Path, out: Path, system: str, weights: str | None) -> dict:
     cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
            "--json", "--sequential"]
-    if system == "dvi" and weights:
+    if system == "dvi":
         cmd += ["--weights", weights]
     return run_cli_json(cmd)
 
@@ -35,20 +38,28 @@ def _run(dataset: Path, out: Path, system: str, weights: str | None) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="an ASL folder with ground truth and imu0")
-    ap.add_argument("--weights", default=None, help="the learned system's checkpoint")
+    ap.add_argument("--weights", default="shipped",
+                    help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--fraction", type=float, default=0.05, help="fraction of cam0 frames degraded")
     ap.add_argument("--seed", type=int, default=0, help="draws of the frames and their defects")
+    ap.add_argument("--first-frames", type=int, default=0,
+                    help="degrade the first N frames (all with --first-mode) instead of a drawn fraction")
+    ap.add_argument("--first-mode", choices=FAULT_MODES, default="dark")
     ap.add_argument("--systems", default="classic,dvi")
     ap.add_argument("--no-clean", action="store_true", help="skip the runs on the clean sequence")
     ap.add_argument("--work", default="out/bench_frame_faults")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
     src = Path(args.dataset)
-    work = Path(args.work) / f"{src.name}_f{args.fraction:g}_s{args.seed}"
+    what = f"first{args.first_frames}{args.first_mode}" if args.first_frames else f"f{args.fraction:g}"
+    work = Path(args.work) / f"{src.name}_{what}_s{args.seed}"
     faulted = work / "data"
     if faulted.exists():
         shutil.rmtree(faulted)
-    faults = fault_asl_frames(src, faulted, args.fraction, args.seed, SPARED_START_S)
+    if args.first_frames:
+        faults = fault_first_frames(src, faulted, args.first_frames, args.first_mode, args.seed)
+    else:
+        faults = fault_asl_frames(src, faulted, args.fraction, args.seed, SPARED_START_S)
     runs = []
     for system in args.systems.split(","):
         for condition, ds in ([] if args.no_clean else [("clean", src)]) + [("faulted", faulted)]:
@@ -58,7 +69,9 @@ def main() -> None:
             print(f"{system} {condition}: ATE {'n/a' if ate is None else f'{ate:.4f} m'} ({time.time() - t0:.0f} s)"
                   + (f", failed: {m['error']}" if "error" in m else ""), flush=True)
             runs.append({"system": system, "condition": condition, **m})
-    summary = {"dataset": str(src), "fraction": args.fraction, "seed": args.seed, "spared_start_s": SPARED_START_S,
+    summary = {"dataset": str(src), "seed": args.seed,
+               **({"first_frames": args.first_frames, "first_mode": args.first_mode} if args.first_frames else
+                  {"fraction": args.fraction, "spared_start_s": SPARED_START_S}),
                "faulted_frames": [{"t_ns": t, "mode": mode} for t, mode in faults], "weights": args.weights,
                "runs": runs}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -85,3 +85,48 @@ def test_the_gate_costs_no_good_frame_after_a_burst_and_takes_a_lasting_change_o
     assert gate.pass_over(dark, suspect=False) is False and gate.reference == lit  # taken, the reference kept
     with pytest.raises(ValueError):
         DegradedFrameGate(max_run=-1)
+
+
+def test_the_gate_says_when_a_lasting_change_of_light_is_confirmed():
+    lit = image_quality(_flight("slow", 1, size=QUALITY_SIZE)[0])
+    dark = image_quality(_spoil(_flight("slow", 1, size=QUALITY_SIZE)[0], "dark"))
+    blurred = image_quality(_spoil(_flight("slow", 1, size=QUALITY_SIZE)[0], "blur"))
+    gate = DegradedFrameGate(max_run=2)
+    changed = []
+    for q in [lit, dark, dark, dark, dark, dark]:
+        gate.pass_over(q)
+        changed.append(gate.light_changed)
+    assert changed == [False, False, False, False, True, False]  # the 4th dark frame confirms the forced 3rd
+    gate = DegradedFrameGate(max_run=2)
+    changed = []
+    for q in [lit, dark, dark, dark, lit]:  # a burst: the lit frame after the forced one is no change of light
+        gate.pass_over(q)
+        changed.append(gate.light_changed)
+    assert not any(changed)
+    gate = DegradedFrameGate(max_run=2)
+    for q in [lit, blurred, blurred, blurred, blurred]:  # a lasting loss of sharpness keeps the light
+        gate.pass_over(q)
+        assert not gate.light_changed
+
+
+def test_a_dark_first_frame_does_not_fix_the_learned_frontends_brightness_gain_for_the_run():
+    """A camera whose first frame is badly exposed (auto-exposure still settling): the gain that first frame
+    fixed is fixed again once the gate confirms the light has changed, here at frame 4."""
+    frames = _flight("slow", 6)
+    cam = PinholeCamera("cam0", W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
+    band = (0.15, 0.65)
+    fe = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=band))
+    dark0 = _spoil(frames[0], "dark")
+    assert fe.add_frame(0, 0.0, dark0)
+    first_gain = fe.gain
+    assert first_gain > 3.0  # the dark frame is brought up to the band's low edge
+    kept = [fe.add_frame(i, 0.05 * i, frames[i]) for i in range(1, 6)]
+    assert kept == [False, False, True, True, True]  # 2 passed over, 3 forced, 4 confirms the change of light
+    from frontend.brightness import brightness_gain
+
+    assert fe.gain == pytest.approx(brightness_gain(float(frames[4].mean()) / 255.0, band))
+    assert fe.gain < first_gain / 3.0
+    steady = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=band))
+    for i in range(6):  # a sound start: the gain stays what the first frame fixed
+        steady.add_frame(i, 0.05 * i, frames[i] if i not in (2, 3, 4) else _spoil(frames[i], "dark", i))
+    assert steady.gain == brightness_gain(float(frames[0].mean()) / 255.0, band)

@@ -171,6 +171,28 @@ def test_a_faulted_sequence_copy_degrades_its_drawn_frames_only(tmp_path):
         fault_asl_frames(tmp_path / "src", tmp_path / "corrupt", 1.0)
 
 
+def test_a_copy_with_its_first_frames_degraded(tmp_path):
+    """The auto-exposure start of bench_frame_faults.py --first-frames: the first frames by time, one mode."""
+    import cv2
+
+    from dvi_common.synth.image_faults import fault_first_frames
+
+    src_data = _asl_camera(tmp_path / "src")
+    faults = fault_first_frames(tmp_path / "src", tmp_path / "dst", 2, "dark")
+    assert faults == [(1_000_000_000, "dark"), (1_050_000_000, "dark")]
+    dst_data = tmp_path / "dst" / "mav0" / "cam0" / "data"
+    for t in (1_000_000_000, 1_050_000_000, 1_100_000_000):
+        before = cv2.imread(str(src_data / f"{t}.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+        after = cv2.imread(str(dst_data / f"{t}.png"), cv2.IMREAD_GRAYSCALE).astype(float)
+        assert (after.mean() < 0.2 * before.mean()) == (t < 1_100_000_000)
+    with pytest.raises(ValueError, match="mode"):
+        fault_first_frames(tmp_path / "src", tmp_path / "x", 1, "foggy")
+    with pytest.raises(ValueError, match="count"):
+        fault_first_frames(tmp_path / "src", tmp_path / "x", 21, "dark")
+    with pytest.raises(FileExistsError):
+        fault_first_frames(tmp_path / "src", tmp_path / "dst", 1, "dark")
+
+
 def test_the_defect_draws_are_pinned():
     """A change to the defects or their draws would silently change the vision_fault training data of a resumed
     run (checkpoints/stage1_320l_vf was trained on these): the frames and modes drawn for six held-out seeds,

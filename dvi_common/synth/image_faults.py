@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -52,6 +53,39 @@ def degrade(image: np.ndarray, mode: str, rng: np.random.Generator) -> np.ndarra
 FAULTS_FILE = "frame_faults.csv"  # beside mav0/: which frames of a faulted copy were degraded, and how
 
 
+def _camera_rows(src: Path, camera: str) -> tuple[np.ndarray, list[str]]:
+    """(timestamps ns, image file names) of an ASL camera folder's ``data.csv``."""
+    cam = src / "mav0" / camera
+    if not (cam / "data.csv").is_file():
+        raise FileNotFoundError(f"{cam / 'data.csv'}: not an ASL camera folder")
+    with open(cam / "data.csv", newline="") as f:
+        rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+    return np.array([int(r[0]) for r in rows], dtype=np.int64), [r[1].strip() for r in rows]
+
+
+def _copy_with_faults(src: Path, dst: Path, camera: str, stamps: np.ndarray, names: list[str], chosen,
+                      next_mode: Callable[[], str], rng: np.random.Generator) -> list[tuple[int, str]]:
+    """Copy ``src`` to ``dst``, then degrade ``camera``'s frames ``chosen`` (indices, in order), each with the
+    mode ``next_mode()`` gives and strengths from ``rng``; writes ``dst/frame_faults.csv``, returns the
+    (timestamp ns, mode) pairs."""
+    shutil.copytree(src, dst)
+    faults = []
+    for k in chosen:
+        path = dst / "mav0" / camera / "data" / names[k]
+        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise ValueError(f"{path}: not a readable image")
+        mode = next_mode()
+        out = degrade(image.astype(np.float32) / GREY_LEVELS, mode, rng)
+        cv2.imwrite(str(path), np.round(out * GREY_LEVELS).astype(np.uint8))
+        faults.append((int(stamps[k]), mode))
+    with open(dst / FAULTS_FILE, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["#timestamp [ns]", "mode"])
+        w.writerows(faults)
+    return faults
+
+
 def fault_asl_frames(src: str | Path, dst: str | Path, fraction: float, seed: int = 0, spared_start_s: float = 0.0,
                      camera: str = "cam0") -> list[tuple[int, str]]:
     """Copy the ASL folder ``src`` to ``dst`` with a ``fraction`` of ``camera``'s images degraded.
@@ -64,32 +98,28 @@ def fault_asl_frames(src: str | Path, dst: str | Path, fraction: float, seed: in
     src, dst = Path(src), Path(dst)
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must be in [0, 1], got {fraction}")
-    cam = src / "mav0" / camera
-    if not (cam / "data.csv").is_file():
-        raise FileNotFoundError(f"{cam / 'data.csv'}: not an ASL camera folder")
+    stamps, names = _camera_rows(src, camera)
     if dst.exists():
         raise FileExistsError(f"{dst} exists: the faulted copy goes to a new folder")
-    with open(cam / "data.csv", newline="") as f:
-        rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
-    stamps = np.array([int(r[0]) for r in rows], dtype=np.int64)
-    names = [r[1].strip() for r in rows]
     eligible = np.flatnonzero(stamps > stamps.min() + int(round(spared_start_s * 1e9)))
     rng = np.random.default_rng(seed)
     count = min(int(round(fraction * len(stamps))), len(eligible))
     chosen = np.sort(rng.choice(eligible, size=count, replace=False))
-    shutil.copytree(src, dst)
-    faults = []
-    for k in chosen:
-        path = dst / "mav0" / camera / "data" / names[k]
-        image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise ValueError(f"{path}: not a readable image")
-        mode = str(rng.choice(FAULT_MODES))
-        out = degrade(image.astype(np.float32) / GREY_LEVELS, mode, rng)
-        cv2.imwrite(str(path), np.round(out * GREY_LEVELS).astype(np.uint8))
-        faults.append((int(stamps[k]), mode))
-    with open(dst / FAULTS_FILE, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["#timestamp [ns]", "mode"])
-        w.writerows(faults)
-    return faults
+    return _copy_with_faults(src, dst, camera, stamps, names, chosen, lambda: str(rng.choice(FAULT_MODES)), rng)
+
+
+def fault_first_frames(src: str | Path, dst: str | Path, count: int, mode: str, seed: int = 0,
+                       camera: str = "cam0") -> list[tuple[int, str]]:
+    """Copy the ASL folder ``src`` to ``dst`` with ``camera``'s first ``count`` images degraded by ``mode``
+    (one of :data:`FAULT_MODES`; a camera whose auto-exposure is still settling starts dark or bright).
+    Writes ``dst/frame_faults.csv`` as :func:`fault_asl_frames` does. ``dst`` must not exist."""
+    src, dst = Path(src), Path(dst)
+    if mode not in FAULT_MODES:
+        raise ValueError(f"mode must be one of {FAULT_MODES}, got {mode!r}")
+    stamps, names = _camera_rows(src, camera)
+    if not 0 <= count <= len(stamps):
+        raise ValueError(f"count must be in [0, {len(stamps)}], got {count}")
+    if dst.exists():
+        raise FileExistsError(f"{dst} exists: the faulted copy goes to a new folder")
+    order = np.argsort(stamps, kind="stable")[:count]
+    return _copy_with_faults(src, dst, camera, stamps, names, order, lambda: mode, np.random.default_rng(seed))
