@@ -83,12 +83,12 @@ class DegradedFrameGate:
         """Decide on the next frame: True to pass it over (it looks degraded, ``suspect`` holds and the run has
         room), False to take it (the references move on).
 
-        ``light_changed`` then says whether the frame taken is the second of a lasting change of light: it looks
-        sound against the forced frame before it, and its mean grey level is more than ``brightness_ratio`` off
-        the old reference's. Until then a forced
-        frame may be the last of a burst; after it, whatever was fixed from the old light (the learned
-        frontend's brightness gain) is stale. A first frame that was itself degraded (a camera's auto-exposure
-        still settling) shows up the same way, ``max_run + 2`` frames later."""
+        ``light_changed`` then says whether the frame taken confirms a lasting change of light: it looks sound
+        against the forced frame before it, and its mean grey level is more than ``brightness_ratio`` off the old
+        reference's. Until then a forced frame may be the last of a burst; after it, whatever was fixed from the
+        old light (the learned frontend's brightness gain) is stale. A first frame that was itself degraded (a
+        camera's auto-exposure still settling) shows up the same way: ``max_run + 2`` frames later when every
+        frame is ``suspect``, on the frame after the first forced one in general."""
         degraded = self.degraded(q)
         self.light_changed = False
         if degraded and suspect and self.run < self.max_run:

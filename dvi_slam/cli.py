@@ -16,8 +16,8 @@ from pathlib import Path
 
 from dvi_common.errors import DataError
 from frontend.brightness import BRIGHTNESS_MODES
-
-from frontend.shipped_weights import SHIPPED, UNTRAINED, weights_arg
+from frontend.shipped_weights import (AVERAGED_KEY, SHIPPED, SHIPPED_SOURCE, UNTRAINED, describe_weights, is_shipped,
+                                      require_checkpoint, weights_arg)
 
 from .learned_options import WEIGHTS_HELP, add_learned_run_options
 from .resolution import parse_resolution
@@ -28,7 +28,7 @@ DVI_RESOLUTION = (160, 96)  # the default network's training size (configs/train
 DVI_RUN_SCALE = 2  # the learned run's size over its network's training size, for narrow networks (below)
 DVI_RUN_SCALE_BELOW_WIDTH = 320
 """Unless ``--resolution`` is given, the learned system runs at twice its network's training size when the
-network was trained narrower than 320 pixels (320x192 for the shipped 160x96 weights), else at the training
+network was trained narrower than 320 pixels (320x192 for a network trained at 160x96), else at the training
 size itself (a network trained at 320x192 runs at 320x192, not 640x384). The rule jumps at the threshold (a
 312-wide network runs 624 wide, a 320-wide one 320 wide): it is about cell angle, not a size to reach.
 The network is convolutional and the keyframe rule keeps the flow between keyframes inside its training
@@ -159,6 +159,10 @@ def _network_and_clip_settings(args: argparse.Namespace, values: dict):
     from frontend.train.trainer import load_model
 
     if args.weights:
+        require_checkpoint(args.weights)
+        if args.raw_weights and is_shipped(args.weights):
+            raise DataError(f"--raw-weights: the packaged weights keep only the weight average; give --weights "
+                            f"{SHIPPED_SOURCE} (in the repository) for the raw ones")
         model, ck = load_model(args.weights, averaged=not args.raw_weights)
         return model, ck, settings_for_checkpoint(ck, **values)
     torch.manual_seed(0)
@@ -197,9 +201,10 @@ def cmd_eval_clips(args: argparse.Namespace) -> int:
     seed0 = VALIDATION_SEED_START if args.split == "validation" else HELD_OUT_SEED_START
     clips = synthetic_clips(s, seed0) if args.dataset == "synthetic" else dataset_clips(args.dataset, s)
     res = evaluate_clips(model, clips, s, device=args.device)
-    res["weights"] = args.weights or "untrained"
+    res["weights"] = describe_weights(args.weights)
     res["step"] = ck.get("step") if args.weights else None  # the checkpoint's training step (files move on)
-    res["averaged"] = bool(args.weights and not args.raw_weights and ck.get(EMA_KEY) is not None)
+    res["averaged"] = bool(args.weights and not args.raw_weights
+                           and (ck.get(EMA_KEY) is not None or ck.get(AVERAGED_KEY, False)))
     res["dataset"] = args.dataset
     res["resolution"] = f"{s.width}x{s.height}"
     if args.imu != "off" and args.dataset != "synthetic":
@@ -260,7 +265,8 @@ def cmd_eval_rotation(args: argparse.Namespace) -> int:
         row.update(step_deg=c.step_deg, mean_flow_px=c.mean_flow_px)
         if m is not None:
             row.update(source_motion_m=m[0], source_motion_deg=m[1])
-    res.update(source=args.source, weights=args.weights or "untrained", step=ck.get("step") if args.weights else None,
+    res.update(source=args.source, weights=describe_weights(args.weights),
+               step=ck.get("step") if args.weights else None,
                resolution=f"{s.width}x{s.height}", virtual_hfov_deg=hfov, seed=args.seed,
                flow_range_grid_px=list(flow_range), single_frame=args.single_frame, brightness=args.brightness,
                brightness_band=list(s.brightness_band),
@@ -281,6 +287,7 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 
     if args.weights is None:
         raise DataError(f"export-onnx: --weights {UNTRAINED} has nothing to export; give a checkpoint")
+    require_checkpoint(args.weights)
     model, ck = load_model(args.weights)
     tc = ck.get("train_config", {})
     enc, upd = export_onnx(model, args.out, tc.get("height", DVI_RESOLUTION[1]), tc.get("width", DVI_RESOLUTION[0]))
@@ -313,7 +320,7 @@ def cmd_confidence(args: argparse.Namespace) -> int:
             share = feature_metric_information_share(res, clip.G0, clip.disps0, clip.intr, clip.ii, clip.jj,
                                                      s.n_fixed)
             summaries.append({**confidence_summary(res), **share})
-    source = {"dataset": args.dataset, "weights": args.weights, "clips": len(summaries)}
+    source = {"dataset": args.dataset, "weights": describe_weights(args.weights), "clips": len(summaries)}
     if args.dataset == "synthetic":
         source.update(split=args.split, first_seed=seed0)
     summary = {**source, **mean_confidence_summary(summaries)}
@@ -420,7 +427,7 @@ def _run_dvi(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return exc.code if exc.code == EXIT_BAD_INPUT else 1
     metrics = evaluate_run(seq, out, opt, timing, args.sequential)
-    metrics["weights"] = args.weights or "untrained"
+    metrics["weights"] = describe_weights(args.weights)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     return _report_run(args, metrics, out)
 

@@ -55,16 +55,18 @@ def load_network(weights: str | None, onnx_dir: str | None = None, precision: st
 
     from frontend.clip_solver import NetInPrecision
     from frontend.net.model import DVINet
+    from frontend.shipped_weights import require_checkpoint
     from frontend.train.trainer import load_model
 
     if weights is None and onnx_dir:
-        raise DataError("--onnx needs --weights too (the checkpoint holds the network's configuration)")
+        raise DataError("--onnx needs a checkpoint for its network's configuration, not --weights untrained")
     bf16 = resolve_precision(precision, onnx_dir) == "bf16"
     if weights is None:
         log.warning("--weights untrained: running a randomly initialised network (results are meaningless)")
         torch.manual_seed(0)
         model, train_cfg = DVINet().eval(), {}
     else:
+        require_checkpoint(weights)
         model, ck = load_model(weights)
         train_cfg = ck.get("train_config", {})
     if onnx_dir:

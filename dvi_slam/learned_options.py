@@ -36,9 +36,9 @@ def nonnegative_float(s: str) -> float:
     return v
 
 
-def _declare(p: argparse.ArgumentParser, name: str, weights_help: str | None) -> None:
+def _declare(p: argparse.ArgumentParser, name: str) -> None:
     if name == "weights":
-        p.add_argument("--weights", type=weights_arg, default=SHIPPED, help=weights_help or WEIGHTS_HELP)
+        p.add_argument("--weights", type=weights_arg, default=SHIPPED, help=WEIGHTS_HELP)
     elif name == "onnx":
         p.add_argument("--onnx", default=None,
                        help="dvi: run the network on onnxruntime from this export folder (dvi-slam export-onnx; "
@@ -55,7 +55,8 @@ def _declare(p: argparse.ArgumentParser, name: str, weights_help: str | None) ->
                             "(default: frontend.dvi_frontend.KEYFRAME_FLOW_GRID_PX)")
     elif name == "brightness":
         p.add_argument("--brightness", choices=BRIGHTNESS_MODES, default="auto",
-                       help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame, "
+                       help="dvi: auto (default) scales the run's images by one gain, fixed by the first frame "
+                            "(and again after a lasting change of light), "
                             "that brings its mean brightness into the band the network was trained on (our "
                             "renders: 0.16-0.37 of full scale; real cameras are often brighter); off: as delivered")
     elif name == "global_iterations":
@@ -68,11 +69,7 @@ def _declare(p: argparse.ArgumentParser, name: str, weights_help: str | None) ->
         raise ValueError(f"unknown learned-run option {name!r} (one of {LEARNED_RUN_OPTIONS})")
 
 
-def add_learned_run_options(p: argparse.ArgumentParser, names: tuple[str, ...] = LEARNED_RUN_OPTIONS, *,
-                            weights_help: str | None = None) -> None:
-    """Declare the learned-run options ``names`` (a subset of :data:`LEARNED_RUN_OPTIONS`) on parser ``p``.
-
-    ``weights_help`` replaces the help text of ``--weights`` (``dvi-slam demo`` names its default there).
-    """
+def add_learned_run_options(p: argparse.ArgumentParser, names: tuple[str, ...] = LEARNED_RUN_OPTIONS) -> None:
+    """Declare the learned-run options ``names`` (a subset of :data:`LEARNED_RUN_OPTIONS`) on parser ``p``."""
     for name in names:
-        _declare(p, name, weights_help)
+        _declare(p, name)

@@ -134,7 +134,7 @@ class DviFrontend:
         self.archive: dict[int, _Keyframe] = {}  # every keyframe, with a global phase (no appearance kept)
         self.global_hidden: dict[tuple[int, int], _EdgeState] = {}
         self.keyframe_flow: float | None = None  # the newest keyframe's motion-filter flow from the previous one
-        self.gain: float | None = None  # the brightness gain, fixed by the first frame (brightness_band)
+        self.gain: float | None = None  # brightness gain: the first frame's, or a lasting new light's
         self.gate = DegradedFrameGate(self.cfg.max_skipped_frames)  # ValueError below 0
 
     @property

@@ -28,29 +28,51 @@ UNTRAINED = "untrained"
 """``--weights`` word for a randomly initialised network (torch seed 0): meaningless results."""
 PROVENANCE_KEYS = ("source", "source_sha256", "step")
 """What the packaged file records of where it came from."""
+AVERAGED_KEY = "averaged"
+"""True in the packaged file when its ``model`` is the source's weight average (it keeps no raw weights)."""
 
 
 def shipped_weights_path() -> Path:
-    """Path of the packaged weights; FileNotFoundError naming the file when the install lacks it."""
-    path = Path(str(resources.files("frontend") / "weights" / SHIPPED_FILE))
-    if not path.is_file():
-        raise FileNotFoundError(f"the packaged network weights are missing ({path}); reinstall the package or "
-                                f"give --weights")
-    return path
+    """Path of the packaged weights (not checked: :func:`require_checkpoint` does that where they are opened, so
+    a command that never loads the network runs without them)."""
+    return Path(str(resources.files("frontend") / "weights" / SHIPPED_FILE))
+
+
+def is_shipped(path: str | Path | None) -> bool:
+    """Whether ``path`` is the packaged weights' file."""
+    return path is not None and Path(path).resolve() == shipped_weights_path().resolve()
 
 
 def weights_arg(text: str) -> str | None:
     """argparse ``type`` of ``--weights``: ``shipped`` -> the packaged file's path, ``untrained`` -> None, any
-    other text -> itself (a checkpoint path, checked where it is opened). A usage error when the packaged file
-    is missing."""
+    other non-empty text -> itself (a checkpoint path, checked where it is opened). An empty text (an unset
+    shell variable) is a usage error, not an untrained network."""
+    if not text:
+        raise argparse.ArgumentTypeError(f"expected a checkpoint path, {SHIPPED} or {UNTRAINED} (got an empty "
+                                         f"string)")
     if text == UNTRAINED:
         return None
     if text == SHIPPED:
-        try:
-            return str(shipped_weights_path())
-        except FileNotFoundError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
+        return str(shipped_weights_path())
     return text
+
+
+def require_checkpoint(path: str | Path) -> None:
+    """DataError unless the checkpoint file ``path`` exists (the packaged weights: a broken install)."""
+    from dvi_common.errors import DataError
+
+    if not Path(path).is_file():
+        if is_shipped(path):
+            raise DataError(f"the packaged network weights are missing ({path}): reinstall dvi-slam or give "
+                            f"--weights")
+        raise DataError(f"--weights {path}: no such checkpoint file")
+
+
+def describe_weights(path: str | Path | None) -> str:
+    """How a run's metrics name its weights: ``untrained``, ``shipped (<source checkpoint>)`` or the path."""
+    if path is None:
+        return UNTRAINED
+    return f"{SHIPPED} ({SHIPPED_SOURCE})" if is_shipped(path) else str(path)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -64,11 +86,13 @@ def file_sha256(path: str | Path) -> str:
 
 def inference_checkpoint(ck: dict, source: str, source_sha256: str) -> dict:
     """An inference-only checkpoint dict from a training checkpoint ``ck``: its weight average (or raw weights
-    when it keeps none) as ``model``, its ``net_config`` and ``train_config``, and the provenance keys."""
-    from frontend.train.weight_average import checkpoint_weights
+    when it keeps none) as ``model``, :data:`AVERAGED_KEY` saying which, its ``net_config`` and
+    ``train_config``, and the provenance keys."""
+    from frontend.train.weight_average import EMA_KEY, checkpoint_weights
 
     return {"model": {k: v.clone() for k, v in checkpoint_weights(ck, averaged=True).items()},
             "net_config": ck["net_config"], "train_config": ck.get("train_config", {}),
+            AVERAGED_KEY: ck.get(EMA_KEY) is not None,
             "source": source, "source_sha256": source_sha256, "step": ck.get("step")}
 
 

@@ -22,11 +22,12 @@ from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
 from dvi_slam.learned_options import nonnegative_float
+from frontend.shipped_weights import SHIPPED
 
 SHARED_EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc_V1_01_excerpt"
 
 
-def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: bool,
+def _run(dataset: Path, out: Path, system: str, weights: str, processes: bool,
          keyframe_flow: float | None = None) -> dict:
     cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
            "--json"]
@@ -41,7 +42,7 @@ def _run(dataset: Path, out: Path, system: str, weights: str | None, processes: 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--weights", default="shipped",
+    ap.add_argument("--weights", default=SHIPPED,
                     help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--out", default="logs/compare.json")
     ap.add_argument("--duration", type=float, default=30.0)

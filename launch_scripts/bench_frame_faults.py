@@ -7,7 +7,7 @@ first N frames instead (a camera whose auto-exposure is still settling when the 
     python launch_scripts/bench_frame_faults.py --dataset out/bench_compare/synth_slow_s0 \\
         --weights checkpoints/stage2_320l/last.pt --fraction 0.05 --out logs/frame_faults_slow_s0.json \\
         [--systems classic,dvi] [--no-clean] [--seed 0] [--work out/bench_frame_faults]
-    python launch_scripts/bench_frame_faults.py --dataset out/bench_compare/synth_slow_s0 --first-frames 1 \
+    python launch_scripts/bench_frame_faults.py --dataset out/bench_compare/synth_slow_s0 --first-frames 1 \\
         --first-mode dark --out logs/vision_fault/first_frame_dark_slow_s0.json
 """
 
@@ -21,13 +21,14 @@ from pathlib import Path
 
 from dvi_common.synth.image_faults import FAULT_MODES, fault_asl_frames, fault_first_frames
 from dvi_slam.bench import markdown_table, run_cli_json
+from frontend.shipped_weights import SHIPPED
 
 SPARED_START_S = 2.0
-"""No frame of the first seconds is degraded: what is measured is the flight, not the initialisation (the
-learned frontend also fixes its brightness gain from the first frame)."""
+"""No frame of the first seconds is degraded by ``--fraction``: what is measured is the flight, not the
+initialisation (``--first-frames`` measures the start)."""
 
 
-def _run(dataset: Path, out: Path, system: str, weights: str | None) -> dict:
+def _run(dataset: Path, out: Path, system: str, weights: str) -> dict:
     cmd = ["run", str(dataset), "--system", system, "--sensors", "mono-imu", "--solver", "lm", "--out", str(out),
            "--json", "--sequential"]
     if system == "dvi":
@@ -38,18 +39,21 @@ def _run(dataset: Path, out: Path, system: str, weights: str | None) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="an ASL folder with ground truth and imu0")
-    ap.add_argument("--weights", default="shipped",
+    ap.add_argument("--weights", default=SHIPPED,
                     help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--fraction", type=float, default=0.05, help="fraction of cam0 frames degraded")
     ap.add_argument("--seed", type=int, default=0, help="draws of the frames and their defects")
     ap.add_argument("--first-frames", type=int, default=0,
                     help="degrade the first N frames (all with --first-mode) instead of a drawn fraction")
-    ap.add_argument("--first-mode", choices=FAULT_MODES, default="dark")
+    ap.add_argument("--first-mode", choices=FAULT_MODES, default=None, help="with --first-frames (default dark)")
     ap.add_argument("--systems", default="classic,dvi")
     ap.add_argument("--no-clean", action="store_true", help="skip the runs on the clean sequence")
     ap.add_argument("--work", default="out/bench_frame_faults")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
+    if args.first_mode is not None and not args.first_frames:
+        ap.error("--first-mode needs --first-frames")
+    args.first_mode = args.first_mode or "dark"
     src = Path(args.dataset)
     what = f"first{args.first_frames}{args.first_mode}" if args.first_frames else f"f{args.fraction:g}"
     work = Path(args.work) / f"{src.name}_{what}_s{args.seed}"

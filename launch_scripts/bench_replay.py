@@ -23,6 +23,7 @@ from pathlib import Path
 
 from dvi_slam.bench import markdown_table, run_cli_json
 from dvi_slam.learned_options import nonnegative_float
+from frontend.shipped_weights import SHIPPED
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT_RECORDING = SHARED / "euroc_MH_03_imu_gt"
@@ -44,7 +45,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recording", default=str(DEFAULT_RECORDING))
     ap.add_argument("--camera-yaml", default=str(DEFAULT_CAMERA_YAML))
-    ap.add_argument("--weights", default="shipped",
+    ap.add_argument("--weights", default=SHIPPED,
                     help="the learned system's checkpoint, shipped (default: the packaged weights) or untrained")
     ap.add_argument("--duration", type=float, default=None, help="seconds of the recording (default: all)")
     ap.add_argument("--seed", type=int, default=0, help="room seed")

@@ -17,14 +17,19 @@ from pathlib import Path
 
 from frontend.shipped_weights import SHIPPED_FILE, write_inference_checkpoint
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint", help="training checkpoint (.pt), named relative to the repository root")
+    ap.add_argument("checkpoint", help="training checkpoint (.pt)")
     ap.add_argument("--out", default=None, help=f"default: the package's weights/{SHIPPED_FILE}")
     args = ap.parse_args()
     out = Path(args.out) if args.out else Path(str(resources.files("frontend") / "weights" / SHIPPED_FILE))
-    provenance = write_inference_checkpoint(args.checkpoint, out, source_name=args.checkpoint)
+    src = Path(args.checkpoint).resolve()
+    # recorded relative to the repository root wherever the script was started from (a test compares it)
+    name = src.relative_to(REPO).as_posix() if src.is_relative_to(REPO) else str(src)
+    provenance = write_inference_checkpoint(src, out, source_name=name)
     print(json.dumps({"out": str(out), "bytes": out.stat().st_size, **provenance}, indent=2))
     return 0
 

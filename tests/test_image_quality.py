@@ -107,26 +107,51 @@ def test_the_gate_says_when_a_lasting_change_of_light_is_confirmed():
     for q in [lit, blurred, blurred, blurred, blurred]:  # a lasting loss of sharpness keeps the light
         gate.pass_over(q)
         assert not gate.light_changed
+    gate = DegradedFrameGate(max_run=0)  # nothing passed over: forced at once, confirmed by the next frame
+    changed = []
+    for q in [lit, dark, dark, dark]:
+        assert not gate.pass_over(q)
+        changed.append(gate.light_changed)
+    assert changed == [False, False, True, False]
+    gate = DegradedFrameGate(max_run=2)  # frames not suspect (the classic frontend's tracks survived) are taken
+    changed = []
+    for q in [lit, dark, dark]:
+        assert not gate.pass_over(q, suspect=False)
+        changed.append(gate.light_changed)
+    assert changed == [False, False, True]
 
 
 def test_a_dark_first_frame_does_not_fix_the_learned_frontends_brightness_gain_for_the_run():
     """A camera whose first frame is badly exposed (auto-exposure still settling): the gain that first frame
-    fixed is fixed again once the gate confirms the light has changed, here at frame 4."""
+    fixed is fixed again once the gate confirms the light has changed, at frame 4 and not before. The band
+    sits above the renders' brightness, so every frame's own gain differs from 1 and from the others'."""
+    from frontend.brightness import brightness_gain
+
     frames = _flight("slow", 6)
     cam = PinholeCamera("cam0", W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
-    band = (0.15, 0.65)
+    band = (0.3, 0.9)
+
+    def own_gain(image):
+        return brightness_gain(float((image.astype(np.float32) / 255.0).mean()), band)
+
+    assert len({own_gain(f) for f in frames}) == len(frames) and all(own_gain(f) > 1.05 for f in frames)
     fe = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=band))
     dark0 = _spoil(frames[0], "dark")
     assert fe.add_frame(0, 0.0, dark0)
     first_gain = fe.gain
-    assert first_gain > 3.0  # the dark frame is brought up to the band's low edge
-    kept = [fe.add_frame(i, 0.05 * i, frames[i]) for i in range(1, 6)]
-    assert kept == [False, False, True, True, True]  # 2 passed over, 3 forced, 4 confirms the change of light
-    from frontend.brightness import brightness_gain
-
-    assert fe.gain == pytest.approx(brightness_gain(float(frames[4].mean()) / 255.0, band))
-    assert fe.gain < first_gain / 3.0
+    assert first_gain == own_gain(dark0) and first_gain > 2 * own_gain(frames[0])
+    kept = [fe.add_frame(i, 0.05 * i, frames[i]) for i in range(1, 4)]
+    assert kept == [False, False, True] and fe.gain == first_gain  # 2 passed over; 3 forced, maybe a burst's last
+    assert fe.add_frame(4, 0.2, frames[4]) and fe.gain == own_gain(frames[4])  # 4 confirms the change of light
+    assert fe.add_frame(5, 0.25, frames[5]) and fe.gain == own_gain(frames[4])  # and it holds
     steady = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=band))
-    for i in range(6):  # a sound start: the gain stays what the first frame fixed
+    for i in range(6):  # a sound start and a burst of 3 dark frames: the first frame's gain stays
         steady.add_frame(i, 0.05 * i, frames[i] if i not in (2, 3, 4) else _spoil(frames[i], "dark", i))
-    assert steady.gain == brightness_gain(float(frames[0].mean()) / 255.0, band)
+        assert steady.gain == own_gain(frames[0]), i
+    none = DviFrontend(DVINet(TINY_NET).eval(), cam, DviFrontendConfig(keyframe_flow=0.0, brightness_band=band,
+                                                                       max_skipped_frames=0))
+    none.add_frame(0, 0.0, dark0)
+    none.add_frame(1, 0.05, frames[1])  # no pass-over: taken at once, forced
+    assert none.gain == first_gain
+    none.add_frame(2, 0.1, frames[2])  # confirms at once
+    assert none.gain == own_gain(frames[2])

@@ -167,8 +167,8 @@ def test_real_excerpt_sources_stand_still_and_a_moving_recording_is_refused(tmp_
 @needs_excerpt
 def test_eval_rotation_command_reports_rotation_and_flow_errors():
     r = subprocess.run([sys.executable, "-m", "dvi_slam.cli", "eval-rotation", str(EUROC_EXCERPT), "--clips", "2",
-                        "--iters", "2", "--resolution", "160x96", "--weights", "untrained", "--json"], capture_output=True, text=True,
-                       timeout=300)
+                        "--iters", "2", "--resolution", "160x96", "--weights", "untrained", "--json"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["clips"] == 2 and out["weights"] == "untrained" and out["virtual_hfov_deg"] == 52.0
