@@ -17,7 +17,7 @@ from pathlib import Path
 from dvi_common.errors import DataError
 from frontend.brightness import BRIGHTNESS_MODES
 from frontend.shipped_weights import (AVERAGED_KEY, SHIPPED, SHIPPED_SOURCE, UNTRAINED, describe_weights, is_shipped,
-                                      require_checkpoint, weights_arg)
+                                      weights_arg)
 
 from .learned_options import WEIGHTS_HELP, add_learned_run_options
 from .resolution import parse_resolution
@@ -159,7 +159,6 @@ def _network_and_clip_settings(args: argparse.Namespace, values: dict):
     from frontend.train.trainer import load_model
 
     if args.weights:
-        require_checkpoint(args.weights)
         if args.raw_weights and is_shipped(args.weights):
             raise DataError(f"--raw-weights: the packaged weights keep only the weight average; give --weights "
                             f"{SHIPPED_SOURCE} (in the repository) for the raw ones")
@@ -287,7 +286,6 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
 
     if args.weights is None:
         raise DataError(f"export-onnx: --weights {UNTRAINED} has nothing to export; give a checkpoint")
-    require_checkpoint(args.weights)
     model, ck = load_model(args.weights)
     tc = ck.get("train_config", {})
     enc, upd = export_onnx(model, args.out, tc.get("height", DVI_RESOLUTION[1]), tc.get("width", DVI_RESOLUTION[0]))

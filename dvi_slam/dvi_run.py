@@ -55,7 +55,6 @@ def load_network(weights: str | None, onnx_dir: str | None = None, precision: st
 
     from frontend.clip_solver import NetInPrecision
     from frontend.net.model import DVINet
-    from frontend.shipped_weights import require_checkpoint
     from frontend.train.trainer import load_model
 
     if weights is None and onnx_dir:
@@ -66,7 +65,6 @@ def load_network(weights: str | None, onnx_dir: str | None = None, precision: st
         torch.manual_seed(0)
         model, train_cfg = DVINet().eval(), {}
     else:
-        require_checkpoint(weights)
         model, ck = load_model(weights)
         train_cfg = ck.get("train_config", {})
     if onnx_dir:

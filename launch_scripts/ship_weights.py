@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
-from importlib import resources
 from pathlib import Path
 
-from frontend.shipped_weights import SHIPPED_FILE, write_inference_checkpoint
+from frontend.shipped_weights import SHIPPED_FILE, shipped_weights_path, write_inference_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,7 +24,7 @@ def main() -> int:
     ap.add_argument("checkpoint", help="training checkpoint (.pt)")
     ap.add_argument("--out", default=None, help=f"default: the package's weights/{SHIPPED_FILE}")
     args = ap.parse_args()
-    out = Path(args.out) if args.out else Path(str(resources.files("frontend") / "weights" / SHIPPED_FILE))
+    out = Path(args.out) if args.out else shipped_weights_path()
     src = Path(args.checkpoint).resolve()
     # recorded relative to the repository root wherever the script was started from (a test compares it)
     name = src.relative_to(REPO).as_posix() if src.is_relative_to(REPO) else str(src)

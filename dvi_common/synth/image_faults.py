@@ -67,7 +67,9 @@ def _copy_with_faults(src: Path, dst: Path, camera: str, stamps: np.ndarray, nam
                       next_mode: Callable[[], str], rng: np.random.Generator) -> list[tuple[int, str]]:
     """Copy ``src`` to ``dst``, then degrade ``camera``'s frames ``chosen`` (indices, in order), each with the
     mode ``next_mode()`` gives and strengths from ``rng``; writes ``dst/frame_faults.csv``, returns the
-    (timestamp ns, mode) pairs."""
+    (timestamp ns, mode) pairs. ``dst`` must not exist."""
+    if dst.exists():
+        raise FileExistsError(f"{dst} exists: the faulted copy goes to a new folder")
     shutil.copytree(src, dst)
     faults = []
     for k in chosen:
@@ -99,8 +101,6 @@ def fault_asl_frames(src: str | Path, dst: str | Path, fraction: float, seed: in
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"fraction must be in [0, 1], got {fraction}")
     stamps, names = _camera_rows(src, camera)
-    if dst.exists():
-        raise FileExistsError(f"{dst} exists: the faulted copy goes to a new folder")
     eligible = np.flatnonzero(stamps > stamps.min() + int(round(spared_start_s * 1e9)))
     rng = np.random.default_rng(seed)
     count = min(int(round(fraction * len(stamps))), len(eligible))
@@ -119,7 +119,5 @@ def fault_first_frames(src: str | Path, dst: str | Path, count: int, mode: str, 
     stamps, names = _camera_rows(src, camera)
     if not 0 <= count <= len(stamps):
         raise ValueError(f"count must be in [0, {len(stamps)}], got {count}")
-    if dst.exists():
-        raise FileExistsError(f"{dst} exists: the faulted copy goes to a new folder")
     order = np.argsort(stamps, kind="stable")[:count]
     return _copy_with_faults(src, dst, camera, stamps, names, order, lambda: mode, np.random.default_rng(seed))

@@ -31,6 +31,7 @@ from ..net.config import NetConfig, load_yaml, net_config_from
 from ..net.layers import normalise_images
 from ..net.model import DVINet
 from ..net.update import load_weights, upgrade_state_dict
+from ..shipped_weights import require_checkpoint
 from .data import TRAIN_SEED_START, synthetic_clip
 from .distributed import ClipForward, all_finite, init_from_env
 from .feature_loss import feature_gn_loss
@@ -248,7 +249,8 @@ def pad_optimizer_state(opt: torch.optim.Optimizer) -> None:
 
 def load_model(path: str | Path, map_location="cpu", averaged: bool = True) -> tuple[DVINet, dict]:
     """Model (eval mode) and the raw checkpoint dict. The model holds the checkpoint's weight average when
-    it has one and ``averaged``, else its raw weights."""
+    it has one and ``averaged``, else its raw weights. A missing file is a DataError naming it."""
+    require_checkpoint(path)
     ck = torch.load(path, map_location=map_location, weights_only=False)
     model = DVINet(net_config_from(ck["net_config"]))
     model.load_state_dict(upgrade_state_dict(checkpoint_weights(ck, averaged)))
